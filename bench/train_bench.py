@@ -2,7 +2,7 @@
 
     python bench/train_bench.py [--out-dir /tmp/dchm_train_bench] [--loops 3] [--quick]
 
-Generates a site (6 cameras, 20 people, 10 training frames + 4 test frames, seed 20261213,
+Generates a site (6 cameras, 20 people, 10 training frames + 10 test frames, seed 20261213,
 used nowhere else), then prints per loop, for
 
 * ``superpixel``: the full method (superpixel GS -> filtering -> fine-tuning -> compensation);
@@ -24,6 +24,7 @@ import dataclasses
 import json
 import logging
 import platform
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -50,6 +51,15 @@ def row(method: str, rec: dict) -> str:
             f"loop {_f(rec.get('loop_seconds'), '.0f')} s")
 
 
+def _same_scene(site: Path, want: dict) -> bool:
+    """True when ``site`` already holds a generated scene with these settings."""
+    try:
+        have = json.loads((site / "scene.json").read_text())["config"]
+    except (OSError, ValueError, KeyError):
+        return False
+    return all(have.get(k) == v for k, v in want.items())
+
+
 def evaluate_provider(site: Path, test: tuple[int, int], depth, point_step: int) -> dict:
     """Test-split misalignment, depth AbsRel and MODA of a depth provider, same masks."""
     from dchm.datasets import Dataset
@@ -67,12 +77,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cameras", type=int, default=6)
     ap.add_argument("--people", type=int, default=20)
     ap.add_argument("--train-frames", type=int, default=10)
-    ap.add_argument("--test-frames", type=int, default=4)
+    ap.add_argument("--test-frames", type=int, default=10)
     ap.add_argument("--width", type=int, default=480)
     ap.add_argument("--height", type=int, default=270)
     ap.add_argument("--iterations", type=int, default=25, help="GS iterations per frame")
     ap.add_argument("--processing-width", type=int, default=240)
-    ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--epochs", type=int, default=None,
+                    help="fine-tuning epochs per loop (default: FinetuneConfig)")
     ap.add_argument("--device", default=None)
     ap.add_argument("--skip-ablation", action="store_true")
     ap.add_argument("--quick", action="store_true",
@@ -98,9 +109,11 @@ def main(argv: list[str] | None = None) -> int:
     n_frames = args.train_frames + args.test_frames
     test = (args.train_frames, n_frames - 1)
     t0 = time.perf_counter()
-    if not (site / "scene.json").is_file():
-        write_scene(site, SceneConfig(cameras=args.cameras, people=args.people, frames=n_frames,
-                                      width=args.width, height=args.height, seed=SEED))
+    scene_cfg = dict(cameras=args.cameras, people=args.people, frames=n_frames,
+                     width=args.width, height=args.height, seed=SEED)
+    if not _same_scene(site, scene_cfg):
+        shutil.rmtree(site, ignore_errors=True)  # a scene of other settings: start over
+        write_scene(site, SceneConfig(**scene_cfg))
     print(f"# site {site}: {args.cameras} cameras, {args.people} people, {args.train_frames} "
           f"train + {args.test_frames} test frames, {args.width}x{args.height}, seed {SEED} "
           f"({time.perf_counter() - t0:.0f} s)")
@@ -111,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         base,
         gs=dataclasses.replace(base.gs, iterations=args.iterations,
                                processing_width=args.processing_width),
-        finetune=dataclasses.replace(base.finetune, epochs=args.epochs),
+        finetune=(base.finetune if args.epochs is None
+                  else dataclasses.replace(base.finetune, epochs=args.epochs)),
     )
     results: dict[str, list[dict]] = {}
 

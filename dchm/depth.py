@@ -26,7 +26,7 @@ from scipy.ndimage import maximum_filter1d
 
 from .calibration import Camera
 from .config import DepthConfig
-from .geometry import pixel_rays
+from .geometry import backproject, pixel_rays
 
 __all__ = [
     "DepthError",
@@ -40,6 +40,8 @@ __all__ = [
     "network_input",
     "refine_full_resolution",
     "view_cardboard",
+    "board_height",
+    "BOARD_HEIGHT_SCALE",
     "cardboard_depth",
     "make_depth",
 ]
@@ -223,7 +225,10 @@ def resize_depth(depth: np.ndarray, height: int, width: int, name: str = "depth"
 
 # -- ONNX ------------------------------------------------------------------------------------
 _CARD_KEYS = ("input_size", "mean", "std", "extra_channels", "depth_scale", "output")
-_EXTRA = ("ground_depth", "mask", "cardboard")
+_EXTRA = ("ground_depth", "mask", "cardboard", "board_height")
+
+#: metres per unit of the ``board_height`` input channel
+BOARD_HEIGHT_SCALE = 2.0
 
 
 class ModelCard(dict):  # type: ignore[type-arg]
@@ -277,6 +282,24 @@ def view_cardboard(mask: np.ndarray, ground_depth: np.ndarray, cam: Camera,
                            offset=cfg.cardboard_offset)
 
 
+def board_height(cardboard: np.ndarray, cam: Camera) -> np.ndarray:
+    """Height above the ground of each pixel's point on its cardboard board.
+
+    cardboard: (H, W) float32 z-depth, metres (0 = unknown), e.g. :func:`view_cardboard`;
+    cam: the camera at (H, W). Returns (H, W) float32 metres, 0 where the depth is unknown.
+    A pixel standing higher than a person can be (about 2 m) cannot lie on the board of the
+    blob's visible foot: it belongs to someone farther away whose feet are hidden.
+    """
+    d = np.asarray(cardboard, np.float32)
+    out = np.zeros(d.shape, np.float32)
+    vv, uu = np.nonzero(d > 0)
+    if vv.size:
+        X = backproject(np.stack([uu, vv], axis=1).astype(np.float64),
+                        d[vv, uu].astype(np.float64), cam)
+        out[vv, uu] = X[:, 2].astype(np.float32)
+    return out
+
+
 def network_input(image: np.ndarray, ground_depth: np.ndarray, mask: np.ndarray,
                   card: Mapping[str, Any], *, cam: Camera | None = None,
                   depth_config: DepthConfig | None = None,
@@ -301,7 +324,9 @@ def network_input(image: np.ndarray, ground_depth: np.ndarray, mask: np.ndarray,
     -------
     (C, h, w) float32: normalised RGB (``INTER_AREA``), then per extra channel:
     ``ground_depth / depth_scale`` (nearest), ``mask`` 0/1 (nearest), ``cardboard``:
-    :func:`cardboard_depth` at full resolution / depth_scale (nearest), 0 off people.
+    :func:`cardboard_depth` at full resolution / depth_scale (nearest), 0 off people,
+    ``board_height``: :func:`board_height` of that cardboard / ``BOARD_HEIGHT_SCALE``
+    (nearest), 0 off people.
     """
     h, w = (int(v) for v in card["input_size"])
     scale = float(card["depth_scale"])
@@ -314,12 +339,15 @@ def network_input(image: np.ndarray, ground_depth: np.ndarray, mask: np.ndarray,
             src = np.asarray(ground_depth, np.float32) / scale
         elif extra == "mask":
             src = (np.asarray(mask) > 0).astype(np.float32)
-        elif extra == "cardboard":
+        elif extra in ("cardboard", "board_height"):
+            if cam is None:
+                raise DepthError(f"the {extra!r} input channel needs the view's camera")
             if cardboard is None:
-                if cam is None:
-                    raise DepthError("the 'cardboard' input channel needs the view's camera")
                 cardboard = view_cardboard(mask, ground_depth, cam, depth_config)
-            src = np.asarray(cardboard, np.float32) / scale
+            if extra == "cardboard":
+                src = np.asarray(cardboard, np.float32) / scale
+            else:
+                src = board_height(cardboard, cam) / BOARD_HEIGHT_SCALE
         else:
             raise DepthError(f"unknown extra channel {extra!r}; known {list(_EXTRA)}")
         chans.append(cv2.resize(src, (w, h), interpolation=cv2.INTER_NEAREST)[None])

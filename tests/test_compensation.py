@@ -86,6 +86,22 @@ def test_foreground_refines_and_existing_masks_block(scene):
     np.testing.assert_array_equal(out2, have)
 
 
+def test_no_foreground_evidence_drops_the_candidate(scene):
+    # The projected person lands where the view's background model sees nothing (hidden
+    # behind a static object): by default no mask is invented; the hull fallback adds one.
+    calib, maps = scene
+    lab1, dep1 = maps["C1"]
+    lab2, _ = maps["C2"]
+    fg = np.zeros(lab2.shape, np.float32)
+    src = [(calib.camera("C1"), lab1, dep1)]
+    strict = CompensationConfig(tau_pcs=20, hull_dilation=2)
+    out = compensate_view(calib.camera("C2"), np.zeros_like(lab2), src, strict, foreground=fg)
+    assert out.max() == 0
+    loose = CompensationConfig(tau_pcs=20, hull_dilation=2, fallback_to_hull=True)
+    out = compensate_view(calib.camera("C2"), np.zeros_like(lab2), src, loose, foreground=fg)
+    assert ((out > 0) & (lab2 > 0)).sum() > 0.5 * (lab2 > 0).sum()
+
+
 def test_small_groups_and_wrong_depth(scene):
     calib, maps = scene
     lab1, dep1 = maps["C1"]

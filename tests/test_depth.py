@@ -17,6 +17,7 @@ from dchm.depth import (
     DepthError,
     OnnxDepth,
     OracleDepth,
+    board_height,
     cardboard_depth,
     ground_median_scale,
     load_card,
@@ -96,6 +97,26 @@ def test_cardboard_with_camera_is_a_vertical_board_through_the_foot() -> None:
     off = cardboard_depth(lab, gd, window=0, cam=cam, offset=0.3)
     pts_off = cam.backproject(np.stack([c, r], 1).astype(float), off[r, c])
     np.testing.assert_allclose(pts_off[:, 1], pts[:, 1] + 0.3, atol=0.005)  # n ~ +y
+
+
+def test_board_height_is_the_height_of_the_pixel_on_its_board() -> None:
+    cam = _camera()
+    gd = ground_depth_map(cam, GroundArea((-20, 20), (-5, 40)))
+    # a flat person 1.7 m tall on the plane y = 2: its top pixels stand ~1.7 m high, its
+    # feet ~0 m; a second, taller "person" (2.6 m) merged above it reads above 2 m
+    o, dirs = pixel_rays(pixel_grid(H, W), cam)
+    s = (2.0 - o[1]) / dirs[:, 1]
+    hit = o + dirs * s[:, None]
+    on = (np.abs(hit[:, 0]) <= 0.3) & (hit[:, 2] >= 0) & (hit[:, 2] <= 2.6)
+    lab = on.reshape(H, W).astype(np.int32)
+    d = cardboard_depth(lab, gd, window=0, cam=cam, offset=0.0)
+    h = board_height(d, cam)
+    z = hit[:, 2].reshape(H, W)
+    known = d > 0
+    assert known.sum() > 50
+    np.testing.assert_allclose(h[known], z[known], atol=0.15)
+    assert h[~known].max() == 0.0
+    assert h[known].max() > 2.3 and h[known].min() < 0.2
 
 
 def test_cardboard_provider_checks_shapes() -> None:

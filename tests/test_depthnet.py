@@ -106,6 +106,28 @@ def test_make_input_cardboard_channel_matches_dchm(look_at_camera):
     np.testing.assert_allclose(x[5], want_small, rtol=1e-6)
 
 
+def test_make_input_board_height_channel(look_at_camera):
+    from dchm.depth import BOARD_HEIGHT_SCALE, board_height, view_cardboard
+    from dchm.geometry import ground_depth_map
+
+    cfg = dataclasses.replace(SMALL, extra_channels=("ground_depth", "mask", "cardboard",
+                                                     "board_height"))
+    cam = look_at_camera("C1", (0.0, -8.0, 2.5), (0.0, 2.0, 0.0))
+    gd = ground_depth_map(cam)
+    mask = np.zeros((90, 160), np.int32)
+    mask[30:70, 60:75] = 1
+    x = make_input(np.zeros((90, 160, 3), np.uint8), gd, mask, cfg, cam)
+    assert x.shape == (7, 32, 48)
+    import cv2
+
+    h = board_height(view_cardboard(mask, gd, cam), cam)
+    assert h.max() > 0.5  # the blob's top stands well above its foot
+    want = cv2.resize(h / BOARD_HEIGHT_SCALE, (48, 32), interpolation=cv2.INTER_NEAREST)
+    np.testing.assert_allclose(x[6], want, rtol=1e-6)
+    with pytest.raises(TrainingConfigError, match="board_height"):
+        NetConfig(extra_channels=("ground_depth", "mask", "board_height"))
+
+
 def test_config_rejects_bad_size():
     with pytest.raises(TrainingConfigError, match="divisible by 4"):
         NetConfig(input_height=30, input_width=48, widths=(8, 16, 16))

@@ -36,7 +36,7 @@ def test_train_end_to_end_and_resume(scene, tmp_path, capsys):
     assert (work / "loop1.pt").is_file() and (work / "masks1.npz").is_file()
     card = json.loads(out.with_suffix(".json").read_text())
     assert card["input_size"] == [48, 80]
-    assert card["extra_channels"] == ["ground_depth", "mask", "cardboard"]
+    assert card["extra_channels"] == ["ground_depth", "mask", "cardboard", "board_height"]
     assert card["output"] == "metric" and card["name"] == "tiny"
     assert card["training"]["loops"] == 1 and card["training"]["seed"] == 3
     assert card["training"]["command"].startswith("dchm train")
@@ -53,7 +53,7 @@ def test_train_end_to_end_and_resume(scene, tmp_path, capsys):
 
     # The exported model runs in onnxruntime at the card's size.
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    y = sess.run(["depth"], {"input": np.zeros((1, 6, 48, 80), np.float32)})[0]
+    y = sess.run(["depth"], {"input": np.zeros((1, 7, 48, 80), np.float32)})[0]
     assert y.shape == (1, 1, 48, 80) and np.all(y > 0)
 
     # Resume: loop 1 comes from the checkpoint, only loop 2 runs.

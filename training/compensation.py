@@ -16,9 +16,10 @@ Method (numpy + OpenCV + scikit-learn; no torch):
    earlier candidate of this pass covers more than ``tau_m`` the two are merged (union).
 5. Refinement (SAM is not available): the new mask is the footprint restricted to ``v``'s
    weak foreground (background-subtraction score >= ``foreground_weak``) and to pixels no
-   existing mask holds; when that keeps less than ``min_fill`` of the footprint (e.g. a
-   person the same colour as the ground), the footprint itself is used. Masks under
-   ``min_area`` pixels are dropped.
+   existing mask holds; when that keeps less than ``min_fill`` of the footprint the candidate
+   is dropped (the person is most likely hidden behind a static object, which the ground
+   test of step 2 cannot see), or, with ``fallback_to_hull``, the footprint itself is used.
+   Masks under ``min_area`` pixels are dropped.
 
 New masks get fresh label ids above the view's existing ones. The thresholds are the
 fields of :class:`~training.config.CompensationConfig` (the paper's tau_pcs and tau_m).
@@ -182,6 +183,8 @@ def compensate_view(
         free = foot & (out == 0)
         m = free if fg is None else (free & fg)
         if fg is not None and m.sum() < config.min_fill * foot.sum():
+            if not config.fallback_to_hull:
+                continue  # no foreground evidence: most likely hidden behind a static object
             m = free
         if m.sum() < config.min_area:
             continue

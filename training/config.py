@@ -197,14 +197,22 @@ class NetConfig:
     input_height, input_width: network input size (card ``input_size = [H, W]``); both must
         be divisible by ``2 ** (len(widths) - 1)``. Default 160 x 288 (16:9, a sixth of
         1080p rows; a standing person 10 m away keeps ~25 rows).
-    widths: channels per U-Net level (4 levels, ~0.12 M parameters, ~0.5 MB ONNX; CPU cost
-        matters more than capacity here, since the network refines the cardboard prior).
+    widths: channels per U-Net level (4 levels, 0.49 M parameters, ~2 MB ONNX, 26 ms per
+        view in onnxruntime on 2 CPU threads). On the site of bench/train_bench.py (loop-1
+        pseudo-depth, 30 epochs, 10 test frames) these widths against (8, 16, 32, 64)
+        (12 ms per view): depth AbsRel 0.058 vs 0.059, MODA 83.0 vs 82.0 (cardboard 81.5).
+        The smaller net underfits the pixels where cardboard is wrong.
     norm_groups: GroupNorm groups per block (batch sizes are tiny, so no BatchNorm).
     mean, std: RGB normalisation after scaling to [0, 1] (ImageNet statistics).
     extra_channels: extra input channels, in order (card ``extra_channels``); default
-        ``ground_depth``, ``mask`` and ``cardboard`` (:func:`dchm.depth.cardboard_depth`, the
+        ``ground_depth``, ``mask``, ``cardboard`` (:func:`dchm.depth.cardboard_depth`, the
         detector's geometric baseline, which is then the prior on person pixels: an
-        untrained network reproduces cardboard depth and training learns corrections).
+        untrained network reproduces cardboard depth and training learns corrections) and
+        ``board_height`` (:func:`dchm.depth.board_height`, each person pixel's height on
+        its board: a pixel standing above ~2 m belongs to someone farther whose feet are
+        hidden; on the bench site 80-100 % of cardboard pixels above 1.8 m are >10 % too
+        near). With it, loop-1 pseudo-depth and 30 epochs gave test misalignment 3.26 m
+        (without it, the bench's loop 1: 3.46 m; cardboard 3.41 m).
     depth_scale: metres per output unit and divisor of the ground-depth channel (10 m).
     max_log_residual: the log-ratio to the prior is clipped to +- this (e^3 ~ 20x).
     sky_prior: prior depth (units of depth_scale) where no calibrated ground is seen.
@@ -219,11 +227,11 @@ class NetConfig:
 
     input_height: int = 160
     input_width: int = 288
-    widths: tuple[int, ...] = (8, 16, 32, 64)
+    widths: tuple[int, ...] = (16, 32, 64, 128)
     norm_groups: int = 8
     mean: tuple[float, float, float] = _IMAGENET_MEAN
     std: tuple[float, float, float] = _IMAGENET_STD
-    extra_channels: tuple[str, ...] = ("ground_depth", "mask", "cardboard")
+    extra_channels: tuple[str, ...] = ("ground_depth", "mask", "cardboard", "board_height")
     depth_scale: float = 10.0
     max_log_residual: float = 3.0
     sky_prior: float = 2.0
@@ -254,7 +262,11 @@ class NetConfig:
         if "ground_depth" not in self.extra_channels:
             raise TrainingConfigError("NetConfig: field 'extra_channels' must include "
                                       "'ground_depth' (the residual prior)")
-        bad = [c for c in self.extra_channels if c not in ("ground_depth", "mask", "cardboard")]
+        if "board_height" in self.extra_channels and "cardboard" not in self.extra_channels:
+            raise TrainingConfigError("NetConfig: field 'extra_channels': 'board_height' needs "
+                                      "'cardboard' too")
+        bad = [c for c in self.extra_channels
+               if c not in ("ground_depth", "mask", "cardboard", "board_height")]
         if bad:
             raise TrainingConfigError(f"NetConfig: unknown extra channels {bad}")
         if len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
@@ -294,7 +306,11 @@ class FinetuneConfig:
     ``e = log d_pred - log d_target`` over one view's valid pixels; L_ground the mean
     ``|log d_pred - log d_ground|`` over background pixels that see calibrated ground.
 
-    epochs: passes over the loop's training views (guess 8; each loop fine-tunes further).
+    epochs: passes over the loop's training views per loop (each loop fine-tunes further).
+        30: on the site of bench/train_bench.py (60 views, loop-1 pseudo-depth) 4 / 30 / 100
+        epochs gave test-split depth AbsRel 0.068 / 0.067 / 0.065 and misalignment
+        3.58 / 3.52 / 3.37 m (cardboard: 0.068, 3.55 m); 4 epochs left the network at the
+        cardboard prior.
     batch_size: views per step.
     lr, weight_decay: AdamW settings.
     si_lambda: Eigen's lambda (0.5 in Eigen et al. 2014; 1 = fully scale invariant).
@@ -308,7 +324,7 @@ class FinetuneConfig:
     grad_clip: gradient-norm clip.
     """
 
-    epochs: int = 8
+    epochs: int = 30
     batch_size: int = 4
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -350,6 +366,13 @@ class CompensationConfig:
         ``hull & (foreground_score >= foreground_weak)``, falling back to the hull when that
         keeps under ``min_fill`` of it (foreground scores are in [0, 1]).
     min_fill: see ``foreground_weak`` (0.2).
+    fallback_to_hull: when the weak foreground fills under ``min_fill`` of the footprint,
+        use the footprint as the mask (True) or drop the candidate (False, default). On
+        the site of bench/train_bench.py (6 cameras, cardboard depth, 5 frames) the
+        fallback added 31 masks of which 26 lay on no person (people hidden behind static
+        objects, or projected through wrong depth) and polluted the next loop's GS; without
+        it 5 masks were added, all on people, and both people the segmenter had missed
+        were recovered.
     min_area: new masks smaller than this many pixels are dropped (20).
     """
 
@@ -362,6 +385,7 @@ class CompensationConfig:
     hull_dilation: int = 3
     foreground_weak: float = 0.5
     min_fill: float = 0.2
+    fallback_to_hull: bool = False
     min_area: int = 20
 
     def __post_init__(self) -> None:
