@@ -4,7 +4,7 @@ scene and on the MultiviewX sample.
     python bench/accuracy.py [--frames 20] [--seed 20261213] [--onnx models/X.onnx]
                              [--out bench/results] [--realism] [--groups]
 
-Synthetic scene (7 cameras, 30 people, seed 20261213 which no test or training run uses):
+Synthetic scene (7 cameras, 30 people, seed 20261213; the shipped model never trained on it):
 rows = foot-point baseline, cardboard depth, ONNX depth (when a model exists), oracle depth;
 each with background segmentation (fitted on the scene's empty ``background/`` frames) and
 with given (ground-truth) masks. Columns = MODA, MODP, precision, recall (0.5 m, MVDet

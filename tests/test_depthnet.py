@@ -172,8 +172,8 @@ def test_depth_loss_ground_term():
     g = torch.tensor([[[1.0, 0.0], [0.0, 4.0]]])
     loss, parts = depth_loss(p, t, v, g, FinetuneConfig(ground_weight=0.5))
     assert parts["si"] == 0.0
-    assert parts["ground"] == pytest.approx(np.log(2), rel=1e-6)
-    assert float(loss) == pytest.approx(0.5 * np.log(2), rel=1e-6)
+    assert parts["ground"] == pytest.approx(np.log(2) ** 2, rel=1e-6)
+    assert float(loss) == pytest.approx(0.5 * np.log(2) ** 2, rel=1e-6)
 
 
 def test_finetune_fits_pseudo_depth():

@@ -304,7 +304,8 @@ class FinetuneConfig:
     Loss = L_si(valid pseudo-depth pixels) + ground_weight * L_ground(ground pixels):
     L_si is Eigen et al.'s scale-invariant log loss ``mean(e^2) - si_lambda mean(e)^2`` with
     ``e = log d_pred - log d_target`` over one view's valid pixels; L_ground the mean
-    ``|log d_pred - log d_ground|`` over background pixels that see calibrated ground.
+    ``(log d_pred - log d_ground)^2`` over background pixels that see calibrated ground
+    (squared: an absolute pull pinned the residual net to its prior, see training/finetune.py).
 
     epochs: passes over the loop's training views per loop (each loop fine-tunes further).
         30: on the site of bench/train_bench.py (60 views, loop-1 pseudo-depth) 4 / 30 / 100
@@ -315,7 +316,7 @@ class FinetuneConfig:
     lr, weight_decay: AdamW settings.
     si_lambda: Eigen's lambda (0.5 in Eigen et al. 2014; 1 = fully scale invariant).
     ground_weight: weight of the ground term (0.5: anchors the metric scale).
-    prior_weight: weight of a log-L1 pull towards the cardboard channel on person pixels
+    prior_weight: weight of a squared-log pull towards the cardboard channel on person pixels
         without valid pseudo-depth (only with that channel): where the views give no
         evidence the network keeps the geometric baseline rather than drifting.
     min_valid_pixels: a view with fewer valid pseudo-depth pixels (network resolution)

@@ -4,8 +4,13 @@ Loss per view (documented in :class:`~training.config.FinetuneConfig`)::
 
     e      = log d_pred - log d_pseudo         on valid pseudo-depth pixels
     L_si   = mean(e^2) - si_lambda * mean(e)^2                  (Eigen et al. 2014)
-    L_gnd  = mean |log d_pred - log d_ground|  on background pixels with calibrated ground
-    L      = L_si + ground_weight * L_gnd
+    L_gnd  = mean (log d_pred - log d_ground)^2  on background pixels with calibrated ground
+    L_pri  = mean (log d_pred - log d_cardboard)^2  on person pixels without valid pseudo-depth
+    L      = L_si + ground_weight * L_gnd + prior_weight * L_pri
+
+The anchor terms are squared, not absolute: an L1 pull has a gradient of constant size at
+the prior, which kept the residual network at exactly its prior (the identity) for most
+initialisations, whatever the pseudo-depth said.
 
 The ground term fixes the metric scale that the scale-invariant term leaves (partly) free.
 Targets are resampled to the network resolution with nearest-neighbour sampling of the
@@ -118,7 +123,7 @@ def depth_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
     l_si = scale_invariant_loss(p, target, valid, config.si_lambda)
     gm = ground > 0
     if bool(gm.any()):
-        l_g = (torch.log(p.clamp_min(1e-6)) - torch.log(ground.clamp_min(1e-6))).abs()[gm].mean()
+        l_g = ((torch.log(p.clamp_min(1e-6)) - torch.log(ground.clamp_min(1e-6))) ** 2)[gm].mean()
     else:
         l_g = p.sum() * 0.0
     loss = l_si + config.ground_weight * l_g
@@ -126,7 +131,7 @@ def depth_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
     if prior is not None and config.prior_weight > 0:
         pm = (prior > 0) & ~valid
         if bool(pm.any()):
-            l_p = (torch.log(p.clamp_min(1e-6)) - torch.log(prior.clamp_min(1e-6))).abs()[pm].mean()
+            l_p = ((torch.log(p.clamp_min(1e-6)) - torch.log(prior.clamp_min(1e-6))) ** 2)[pm].mean()
             loss = loss + config.prior_weight * l_p
     return loss, {"si": float(l_si.detach()), "ground": float(l_g.detach()),
                   "prior": float(l_p.detach())}
