@@ -131,7 +131,8 @@ def depth_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
     if prior is not None and config.prior_weight > 0:
         pm = (prior > 0) & ~valid
         if bool(pm.any()):
-            l_p = ((torch.log(p.clamp_min(1e-6)) - torch.log(prior.clamp_min(1e-6))) ** 2)[pm].mean()
+            e_p = torch.log(p.clamp_min(1e-6)) - torch.log(prior.clamp_min(1e-6))
+            l_p = (e_p**2)[pm].mean()
             loss = loss + config.prior_weight * l_p
     return loss, {"si": float(l_si.detach()), "ground": float(l_g.detach()),
                   "prior": float(l_p.detach())}
