@@ -200,8 +200,9 @@ class NetConfig:
     widths: channels per U-Net level (4 levels, 0.49 M parameters, ~2 MB ONNX, 26 ms per
         view in onnxruntime on 2 CPU threads). On the site of bench/train_bench.py (loop-1
         pseudo-depth, 30 epochs, 10 test frames) these widths against (8, 16, 32, 64)
-        (12 ms per view): depth AbsRel 0.058 vs 0.059, MODA 83.0 vs 82.0 (cardboard 81.5).
-        The smaller net underfits the pixels where cardboard is wrong.
+        (12 ms per view): depth AbsRel 0.058 vs 0.059, MODA 83.0 vs 82.0 (cardboard 81.5),
+        measured with the earlier absolute anchor terms. The smaller net underfit the
+        pixels where cardboard is wrong (their training error 3.36 -> 2.99 m, target 1.41 m).
     norm_groups: GroupNorm groups per block (batch sizes are tiny, so no BatchNorm).
     mean, std: RGB normalisation after scaling to [0, 1] (ImageNet statistics).
     extra_channels: extra input channels, in order (card ``extra_channels``); default
@@ -212,7 +213,8 @@ class NetConfig:
         its board: a pixel standing above ~2 m belongs to someone farther whose feet are
         hidden; on the bench site 80-100 % of cardboard pixels above 1.8 m are >10 % too
         near). With it, loop-1 pseudo-depth and 30 epochs gave test misalignment 3.26 m
-        (without it, the bench's loop 1: 3.46 m; cardboard 3.41 m).
+        (without it, the bench's loop 1: 3.46 m; cardboard 3.41 m; both with the earlier
+        absolute anchor terms).
     depth_scale: metres per output unit and divisor of the ground-depth channel (10 m).
     max_log_residual: the log-ratio to the prior is clipped to +- this (e^3 ~ 20x).
     sky_prior: prior depth (units of depth_scale) where no calibrated ground is seen.
@@ -310,8 +312,8 @@ class FinetuneConfig:
     epochs: passes over the loop's training views per loop (each loop fine-tunes further).
         30: on the site of bench/train_bench.py (60 views, loop-1 pseudo-depth) 4 / 30 / 100
         epochs gave test-split depth AbsRel 0.068 / 0.067 / 0.065 and misalignment
-        3.58 / 3.52 / 3.37 m (cardboard: 0.068, 3.55 m); 4 epochs left the network at the
-        cardboard prior.
+        3.58 / 3.52 / 3.37 m (cardboard: 0.068, 3.55 m), measured with the earlier
+        absolute anchor terms; 4 epochs left the network at the cardboard prior.
     batch_size: views per step.
     lr, weight_decay: AdamW settings.
     si_lambda: Eigen's lambda (0.5 in Eigen et al. 2014; 1 = fully scale invariant).
