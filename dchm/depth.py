@@ -340,7 +340,8 @@ def network_input(image: np.ndarray, ground_depth: np.ndarray, mask: np.ndarray,
         elif extra == "mask":
             src = (np.asarray(mask) > 0).astype(np.float32)
         elif extra in ("cardboard", "board_height"):
-            if cam is None:
+            # the camera builds the cardboard (unless given) and lifts it to heights
+            if cam is None and (cardboard is None or extra == "board_height"):
                 raise DepthError(f"the {extra!r} input channel needs the view's camera")
             if cardboard is None:
                 cardboard = view_cardboard(mask, ground_depth, cam, depth_config)
