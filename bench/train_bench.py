@@ -2,12 +2,13 @@
 
     python bench/train_bench.py [--out-dir /tmp/dchm_train_bench] [--loops 3] [--quick]
 
-Generates a site (6 cameras, 20 people, 10 training frames + 10 test frames, seed 20261213,
+Generates a site (6 cameras, 20 people, 10 training frames + 30 test frames, seed 20261213,
 used nowhere else), then prints per loop, for
 
 * ``superpixel``: the full method (superpixel GS -> filtering -> fine-tuning -> compensation);
 * ``pixel-wise``: the ablation without superpixels;
-* ``untrained``: the randomly initialised network (no loop; test-split figures only);
+* ``untrained``: the randomly initialised network, one row per initialisation seed (no loop;
+  test-split figures only): their spread is how much MODA moves without any learning;
 * ``cardboard``: the cardboard depth baseline on the same masks (test-split figures only);
 
 the valid pseudo-depth fraction, the pseudo-depth AbsRel against ground truth, the mean
@@ -15,6 +16,10 @@ cross-view misalignment of one person's points (metres, test split), test-split 
 the service's localisation (``dchm.pipeline.Detector``, background-subtraction masks), and
 the timings: seconds per frame of GS optimisation and per loop, on this machine.
 Ground truth is used for the figures only, never for training.
+
+The closing checks compare on the same test frames, with a 95 % paired bootstrap interval
+over test frames (the same resampled frames for both sides), for misalignment (mean over
+view pairs) and MODA.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import platform
 import shutil
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +66,37 @@ def _same_scene(site: Path, want: dict) -> bool:
     return all(have.get(k) == v for k, v in want.items())
 
 
+def _totals(rows: np.ndarray) -> tuple[float, float]:
+    """(MODA %, misalignment m) of per-frame rows [frame, TP, FP, FN, GT, mis_sum, pairs]."""
+    tp, fp, fn, gt, ms, mp = rows[:, 1:7].sum(0)
+    moda = 100.0 * (1.0 - (fn + fp) / gt) if gt else float("nan")
+    return moda, (ms / mp if mp else float("nan"))
+
+
+def paired_ci(a: dict, b: dict, n_boot: int = 2000, seed: int = 0) -> dict[str, tuple]:
+    """Differences a - b of MODA and misalignment with 95 % paired bootstrap intervals.
+
+    a, b: records with ``per_frame`` rows over the same frames. Returns
+    ``{"moda": (diff, lo, hi), "misalignment_m": (diff, lo, hi)}``.
+    """
+    ra = np.asarray(a["per_frame"], float)
+    rb = np.asarray(b["per_frame"], float)
+    if ra.shape != rb.shape or not np.array_equal(ra[:, 0], rb[:, 0]):
+        raise ValueError("paired_ci: the two records are not over the same frames")
+    rng = np.random.default_rng(seed)
+    full = np.subtract(_totals(ra), _totals(rb))
+    boots = np.array([np.subtract(_totals(ra[i]), _totals(rb[i]))
+                      for i in rng.integers(0, len(ra), (n_boot, len(ra)))])
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN: no pairs anywhere
+        lo, hi = np.nanpercentile(boots, [2.5, 97.5], axis=0)
+    return {"moda": (full[0], lo[0], hi[0]), "misalignment_m": (full[1], lo[1], hi[1])}
+
+
+def _ci(t: tuple, fmt: str) -> str:
+    return f"{t[0]:+{fmt}} [{t[1]:+{fmt}}, {t[2]:+{fmt}}]"
+
+
 def evaluate_provider(site: Path, test: tuple[int, int], depth, point_step: int) -> dict:
     """Test-split misalignment, depth AbsRel and MODA of a depth provider, same masks."""
     from dchm.datasets import Dataset
@@ -77,13 +114,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cameras", type=int, default=6)
     ap.add_argument("--people", type=int, default=20)
     ap.add_argument("--train-frames", type=int, default=10)
-    ap.add_argument("--test-frames", type=int, default=10)
+    ap.add_argument("--test-frames", type=int, default=30)
     ap.add_argument("--width", type=int, default=480)
     ap.add_argument("--height", type=int, default=270)
     ap.add_argument("--iterations", type=int, default=25, help="GS iterations per frame")
     ap.add_argument("--processing-width", type=int, default=240)
     ap.add_argument("--epochs", type=int, default=None,
                     help="fine-tuning epochs per loop (default: FinetuneConfig)")
+    ap.add_argument("--loop-lr-decay", type=float, default=None,
+                    help="learning-rate factor per loop (default: TrainConfig)")
+    ap.add_argument("--untrained-seeds", type=int, default=3,
+                    help="random initialisations of the untrained network to evaluate")
     ap.add_argument("--device", default=None)
     ap.add_argument("--skip-ablation", action="store_true")
     ap.add_argument("--quick", action="store_true",
@@ -93,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.cameras, args.people, args.train_frames, args.test_frames = 3, 6, 3, 1
         args.loops, args.iterations, args.epochs = 1, 20, 2
+        args.untrained_seeds = 1
 
     import torch
 
@@ -127,15 +169,22 @@ def main(argv: list[str] | None = None) -> int:
         finetune=(base.finetune if args.epochs is None
                   else dataclasses.replace(base.finetune, epochs=args.epochs)),
     )
+    if args.loop_lr_decay is not None:
+        base = dataclasses.replace(base, loop_lr_decay=args.loop_lr_decay)
+    print(f"# fine-tuning: {base.finetune.epochs} epochs per loop, lr {base.finetune.lr:g}, "
+          f"loop_lr_decay {base.loop_lr_decay:g}")
     results: dict[str, list[dict]] = {}
 
-    # Untrained network and cardboard baseline: test-split figures only.
-    torch.manual_seed(base.seed)
-    untrained = out / "untrained.onnx"
-    export_onnx(DepthNet(base.net), untrained, {"training": {"loops": 0}})
-    results["untrained"] = [evaluate_provider(site, test, OnnxDepth(untrained),
-                                              base.metric_point_step)]
-    print(row("untrained", results["untrained"][0]), flush=True)
+    # Untrained network (several initialisations; the first is the one training starts
+    # from) and cardboard baseline: test-split figures only.
+    results["untrained"] = []
+    for i in range(args.untrained_seeds):
+        torch.manual_seed(base.seed + i)
+        untrained = out / f"untrained{i}.onnx"
+        export_onnx(DepthNet(base.net), untrained, {"training": {"loops": 0, "seed": i}})
+        results["untrained"].append(dict(evaluate_provider(site, test, OnnxDepth(untrained),
+                                                           base.metric_point_step), loop=f"s{i}"))
+        print(row("untrained", results["untrained"][-1]), flush=True)
     results["cardboard"] = [evaluate_provider(site, test, CardboardDepth(),
                                               base.metric_point_step)]
     print(row("cardboard", results["cardboard"][0]), flush=True)
@@ -163,11 +212,26 @@ def main(argv: list[str] | None = None) -> int:
         m = [r.get("misalignment_m") for r in sp]
         grows = all(b >= a for a, b in zip(v, v[1:], strict=False))
         print(f"# valid fraction grows loop over loop: {grows} {[round(x, 3) for x in v]}")
-        print(f"# misalignment falls: {m[0] is not None and m[-1] is not None and m[-1] <= m[0]}"
-              f" {[None if x is None else round(x, 3) for x in m]}")
-        cb = results["cardboard"][0].get("moda")
-        print(f"# trained MODA {_f(sp[-1].get('moda'), '.2f')} vs cardboard {_f(cb, '.2f')}: "
-              f"beats cardboard = {cb is not None and sp[-1].get('moda', -1e9) > cb}")
+        falls = all(x is not None for x in m) and all(
+            b <= a for a, b in zip(m, m[1:], strict=False))
+        print(f"# misalignment falls loop over loop: {falls} "
+              f"{[None if x is None else round(x, 3) for x in m]}")
+        cb = results["cardboard"][0]
+        un = [r.get("moda") for r in results["untrained"]]
+        print(f"# trained MODA {_f(sp[-1].get('moda'), '.2f')} vs cardboard "
+              f"{_f(cb.get('moda'), '.2f')}: beats cardboard = "
+              f"{sp[-1].get('moda', -1e9) > cb.get('moda', 1e9)}; untrained "
+              f"{[round(x, 2) for x in un]}")
+        if sp[-1].get("per_frame") and cb.get("per_frame"):
+            vs_cb = paired_ci(sp[-1], cb)
+            vs_first = paired_ci(sp[-1], sp[0])
+            vs_un = paired_ci(sp[-1], results["untrained"][0])
+            print(f"# last loop - cardboard: MODA {_ci(vs_cb['moda'], '.2f')}, misalignment "
+                  f"{_ci(vs_cb['misalignment_m'], '.3f')} m (95 % paired bootstrap over frames)")
+            print(f"# last loop - untrained s0: MODA {_ci(vs_un['moda'], '.2f')}, misalignment "
+                  f"{_ci(vs_un['misalignment_m'], '.3f')} m")
+            print(f"# last loop - loop 1: MODA {_ci(vs_first['moda'], '.2f')}, misalignment "
+                  f"{_ci(vs_first['misalignment_m'], '.3f')} m")
     (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
     print(f"# wrote {out / 'results.json'} ({time.perf_counter() - t0:.0f} s in all)")
     return 0

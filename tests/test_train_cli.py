@@ -46,6 +46,12 @@ def test_train_end_to_end_and_resume(scene, tmp_path, capsys):
                 "gs_seconds_per_frame", "loop_seconds"):
         assert key in rec
     assert 0.0 <= rec["valid_fraction"] <= 1.0
+    # Per-frame test rows add up to the totals (the bench's bootstrap intervals use them).
+    rows = np.asarray(rec["per_frame"], float)
+    assert rows.shape[1] == 7
+    assert rows[:, 1:4].sum(0).tolist() == [rec["tp"], rec["fp"], rec["fn"]]
+    if rec["misalignment_m"] is not None:
+        assert rows[:, 5].sum() / rows[:, 6].sum() == pytest.approx(rec["misalignment_m"])
     if rec["valid_fraction"] > 0:  # the synthetic scene has GT depth
         assert rec["pseudo_absrel"] is not None and rec["pseudo_absrel"] >= 0
     first = capsys.readouterr().out
@@ -65,6 +71,8 @@ def test_train_end_to_end_and_resume(scene, tmp_path, capsys):
     assert log["loops"][0]["valid_fraction"] == rec["valid_fraction"]  # from the checkpoint
     assert "resumed" not in first
     assert (work / "loop2.pt").is_file()
+    # Loop 2 fine-tunes at the decayed learning rate (default loop_lr_decay 0.5).
+    assert log["loops"][1]["finetune_lr"] == pytest.approx(0.5 * log["loops"][0]["finetune_lr"])
     card2 = json.loads(out.with_suffix(".json").read_text())
     assert card2["training"]["loops"] == 2 and len(card2["metrics"]["per_loop"]) == 2
 
@@ -82,3 +90,11 @@ def test_bad_out_suffix(tmp_path, scene, capsys):
                "--no-progress"])
     assert rc == 2
     assert ".onnx" in capsys.readouterr().err
+
+
+def test_bad_loop_lr_decay_is_one_line_exit_2(tmp_path, scene, capsys):
+    rc = main(["train", "--dataset", str(scene), "--out", str(tmp_path / "m.onnx"),
+               "--loop-lr-decay", "0", "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert "loop_lr_decay" in err and "\n" not in err

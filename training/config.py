@@ -416,6 +416,11 @@ class TrainConfig:
         seeded GS converges in a few dozen iterations: on a 7-camera synthetic frame at
         25 iterations, valid fraction 0.19 -> 0.49 and pseudo-depth AbsRel 0.073 -> 0.045
         (cardboard on the same pixels: 0.08). False = the paper's loop 1.
+    loop_lr_decay: loop ``k`` fine-tunes at ``finetune.lr * loop_lr_decay ** (k - 1)``, so
+        later loops refine the previous loop's network on the new pseudo-depth instead of
+        restarting at the full learning rate (each loop's cosine schedule restarts at the
+        lower peak; 1.0 = every loop at ``finetune.lr``). 0.5: our choice, measured in
+        bench/train_bench.py (``--loop-lr-decay``), see models/README.md.
     metric_point_step: pixel subsampling of the misalignment metric.
     backbone: optional user checkpoint (see ``training.depthnet.load_backbone``).
     """
@@ -431,9 +436,13 @@ class TrainConfig:
     superpixels: bool = True
     compensation: bool = True
     init_from_network_first_loop: bool = True
+    loop_lr_decay: float = 0.5
     metric_point_step: int = 2
     backbone: str | None = None
 
     def __post_init__(self) -> None:
         _non_negative(self, "frames", "eval_frames", "seed")
         _positive(self, "metric_point_step")
+        if not 0.0 < self.loop_lr_decay <= 1.0:
+            raise TrainingConfigError(
+                f"TrainConfig: field 'loop_lr_decay' must be in (0, 1], got {self.loop_lr_decay!r}")

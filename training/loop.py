@@ -6,6 +6,7 @@ Per loop ``k = 1..loops``::
       -> per-frame superpixel GS pseudo-depth (loop >= 2 seeded by the network's depth)
       -> cross-view filtering (inside ``pseudo_depth_for_frame``)
       -> fine-tune the depth network on valid pseudo-depth + ground depth
+         (learning rate ``lr * loop_lr_decay ** (k - 1)``)
       -> detection compensation (new masks for the next loop)
       -> checkpoint ``work/loop{k}.pt`` + ``work/masks{k}.npz``, ONNX ``work/loop{k}.onnx``,
          metrics in ``work/log.json``
@@ -124,7 +125,10 @@ def training_masks(seg, images: Mapping[str, np.ndarray]  # type: ignore[no-unty
 
 def evaluate_moda(ds, frames: Sequence[int], depth, segmenter,  # type: ignore[no-untyped-def]
                   *, progress: bool = False, desc: str = "MODA") -> dict[str, Any]:
-    """Test-split MODA (and MODP, precision, recall) of ``Detector`` with a depth provider."""
+    """Test-split MODA (and MODP, precision, recall) of ``Detector`` with a depth provider.
+
+    ``per_frame`` holds ``[frame, TP, FP, FN, GT]`` per frame (for intervals over frames).
+    """
     from tqdm.auto import tqdm
 
     from dchm.evaluation import evaluate_mod
@@ -140,9 +144,15 @@ def evaluate_moda(ds, frames: Sequence[int], depth, segmenter,  # type: ignore[n
         gt = ds.ground_truth(f)
         for x, y in np.asarray(gt.positions).reshape(-1, 2):
             gt_rows.append([f, x, y])
-    r = evaluate_mod(np.asarray(gt_rows, float).reshape(-1, 3),
-                     np.asarray(pred_rows, float).reshape(-1, 3), frames=frames)
-    return r.as_dict()
+    gt_a = np.asarray(gt_rows, float).reshape(-1, 3)
+    pr_a = np.asarray(pred_rows, float).reshape(-1, 3)
+    out: dict[str, Any] = evaluate_mod(gt_a, pr_a, frames=frames).as_dict()
+    per = []
+    for f in frames:  # per-frame counts, for paired bootstrap intervals over frames
+        rf = evaluate_mod(gt_a[gt_a[:, 0] == f], pr_a[pr_a[:, 0] == f], frames=[f])
+        per.append([int(f), rf.tp, rf.fp, rf.fn, rf.n_gt])
+    out["per_frame"] = per
+    return out
 
 
 def misalignment(calibration: Calibration, gt_masks: Mapping[str, np.ndarray],
@@ -343,7 +353,10 @@ def train(
         rec["gs_seconds_per_frame"] = t_gs / len(train_frames)
         # 3. fine-tune.
         t0 = time.perf_counter()
-        rec["finetune"] = finetune(net, samples, config.finetune, device=dev,
+        ft = dataclasses.replace(config.finetune,
+                                 lr=config.finetune.lr * config.loop_lr_decay ** (k - 1))
+        rec["finetune_lr"] = ft.lr
+        rec["finetune"] = finetune(net, samples, ft, device=dev,
                                    seed=config.seed + k, progress=progress,
                                    desc=f"loop {k}: fine-tune")
         rec["finetune_seconds"] = time.perf_counter() - t0
@@ -435,10 +448,12 @@ def evaluate_depth(ds, frames: Sequence[int], depth, seg, *,  # type: ignore[no-
 
     Returns ``misalignment_m`` (see :func:`misalignment`), ``depth_absrel`` (the provider's
     AbsRel on GT person pixels inside the segmenter's foreground, where the dataset has GT
-    depth) and the :func:`evaluate_moda` fields (``moda``, ``modp``, ...).
+    depth) and the :func:`evaluate_moda` fields (``moda``, ``modp``, ...); each
+    ``per_frame`` row is ``[frame, TP, FP, FN, GT, misalignment sum (m), pairs]``.
     """
     out: dict[str, Any] = {}
     mis, pairs = 0.0, 0
+    per_mis: dict[int, tuple[float, int]] = {}
     ar_sum, ar_n = 0.0, 0
     for f in frames:
         fs = ds.load_frame(f)
@@ -460,9 +475,12 @@ def evaluate_depth(ds, frames: Sequence[int], depth, seg, *,  # type: ignore[no-
         if p:
             mis += m_ * p
             pairs += p
+            per_mis[int(f)] = (m_ * p, p)
     out["misalignment_m"] = mis / pairs if pairs else None
     out["depth_absrel"] = ar_sum / ar_n if ar_n else None
     out.update(evaluate_moda(ds, frames, depth, seg, progress=progress))
+    for row in out["per_frame"]:
+        row.extend(per_mis.get(row[0], (0.0, 0)))
     return out
 
 

@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-frames", type=int, default=0,
                    help="score at most N test-split frames per loop (0 = all)")
     p.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs per loop")
+    p.add_argument("--loop-lr-decay", type=float, default=None, metavar="F",
+                   help="loop k fine-tunes at lr * F**(k-1) (default 0.5; 1 = no decay)")
     p.add_argument("--iterations", type=int, default=None, help="GS iterations per frame")
     p.add_argument("--processing-width", type=int, default=None,
                    help="GS processing width in pixels")
@@ -59,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
                       superpixels=not args.no_superpixels,
                       compensation=not args.no_compensation, backbone=args.backbone,
                       init_from_network_first_loop=not args.paper_first_loop)
+    if args.loop_lr_decay is not None:
+        cfg = dataclasses.replace(cfg, loop_lr_decay=args.loop_lr_decay)
     if args.epochs is not None:
         cfg = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune,
                                                                     epochs=args.epochs))
@@ -95,7 +99,8 @@ def _command(args: argparse.Namespace) -> str:
     parts = ["dchm", "train", "--dataset", str(args.dataset), "--out", str(args.out),
              "--loops", str(args.loops), "--seed", str(args.seed)]
     for flag, val in (("--frames", args.frames), ("--eval-frames", args.eval_frames),
-                      ("--epochs", args.epochs), ("--iterations", args.iterations),
+                      ("--epochs", args.epochs), ("--loop-lr-decay", args.loop_lr_decay),
+                      ("--iterations", args.iterations),
                       ("--processing-width", args.processing_width), ("--device", args.device),
                       ("--work", args.work), ("--backbone", args.backbone)):
         if val:
