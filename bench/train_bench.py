@@ -127,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="random initialisations of the untrained network to evaluate")
     ap.add_argument("--device", default=None)
     ap.add_argument("--skip-ablation", action="store_true")
+    ap.add_argument("--only-ablation", action="store_true",
+                    help="train only the pixel-wise ablation (baselines are still evaluated)")
     ap.add_argument("--quick", action="store_true",
                     help="a smoke run: 3 cameras, 6 people, 3 + 1 frames, 1 loop")
     args = ap.parse_args(argv)
@@ -189,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
                                               base.metric_point_step)]
     print(row("cardboard", results["cardboard"][0]), flush=True)
 
-    variants = [("superpixel", base)]
+    variants = [] if args.only_ablation else [("superpixel", base)]
     if not args.skip_ablation:
         variants.append(("pixel-wise", dataclasses.replace(base, superpixels=False)))
     for name, cfg in variants:

@@ -13,7 +13,7 @@ ort = pytest.importorskip("onnxruntime")
 from dchm.cli import main  # noqa: E402
 
 FAST = ["--iterations", "5", "--processing-width", "160", "--epochs", "2",
-        "--input-size", "48", "80", "--no-progress", "--seed", "3"]
+        "--loop-lr-decay", "0.5", "--input-size", "48", "80", "--no-progress", "--seed", "3"]
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +71,7 @@ def test_train_end_to_end_and_resume(scene, tmp_path, capsys):
     assert log["loops"][0]["valid_fraction"] == rec["valid_fraction"]  # from the checkpoint
     assert "resumed" not in first
     assert (work / "loop2.pt").is_file()
-    # Loop 2 fine-tunes at the decayed learning rate (default loop_lr_decay 0.5).
+    # Loop 2 fine-tunes at the decayed learning rate (--loop-lr-decay 0.5 in FAST).
     assert log["loops"][1]["finetune_lr"] == pytest.approx(0.5 * log["loops"][0]["finetune_lr"])
     card2 = json.loads(out.with_suffix(".json").read_text())
     assert card2["training"]["loops"] == 2 and len(card2["metrics"]["per_loop"]) == 2

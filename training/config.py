@@ -416,11 +416,12 @@ class TrainConfig:
         seeded GS converges in a few dozen iterations: on a 7-camera synthetic frame at
         25 iterations, valid fraction 0.19 -> 0.49 and pseudo-depth AbsRel 0.073 -> 0.045
         (cardboard on the same pixels: 0.08). False = the paper's loop 1.
-    loop_lr_decay: loop ``k`` fine-tunes at ``finetune.lr * loop_lr_decay ** (k - 1)``, so
-        later loops refine the previous loop's network on the new pseudo-depth instead of
-        restarting at the full learning rate (each loop's cosine schedule restarts at the
-        lower peak; 1.0 = every loop at ``finetune.lr``). 0.5: our choice, measured in
-        bench/train_bench.py (``--loop-lr-decay``), see models/README.md.
+    loop_lr_decay: loop ``k`` fine-tunes at ``finetune.lr * loop_lr_decay ** (k - 1)``
+        (each loop's cosine schedule restarts at that peak). 1.0 (every loop at
+        ``finetune.lr``): on bench/train_bench.py (30 test frames) 1.0 gave misalignment
+        3.699 / 3.668 / 3.660 m and MODA 79.17 / 82.83 / 82.67 over the loops, 0.5 gave
+        3.699 / 3.717 / 3.696 m and 79.17 / 82.33 / 81.33: with a decayed rate the later
+        loops barely move the network.
     metric_point_step: pixel subsampling of the misalignment metric.
     backbone: optional user checkpoint (see ``training.depthnet.load_backbone``).
     """
@@ -436,7 +437,7 @@ class TrainConfig:
     superpixels: bool = True
     compensation: bool = True
     init_from_network_first_loop: bool = True
-    loop_lr_decay: float = 0.5
+    loop_lr_decay: float = 1.0
     metric_point_step: int = 2
     backbone: str | None = None
 

@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="score at most N test-split frames per loop (0 = all)")
     p.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs per loop")
     p.add_argument("--loop-lr-decay", type=float, default=None, metavar="F",
-                   help="loop k fine-tunes at lr * F**(k-1) (default 0.5; 1 = no decay)")
+                   help="loop k fine-tunes at lr * F**(k-1) (default 1: no decay)")
     p.add_argument("--iterations", type=int, default=None, help="GS iterations per frame")
     p.add_argument("--processing-width", type=int, default=None,
                    help="GS processing width in pixels")
