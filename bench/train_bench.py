@@ -111,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out-dir", type=Path, default=Path("/tmp/dchm_train_bench"))
     ap.add_argument("--loops", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=SEED,
+                    help="site seed (training seeds follow it; default: the bench's site)")
     ap.add_argument("--cameras", type=int, default=6)
     ap.add_argument("--people", type=int, default=20)
     ap.add_argument("--train-frames", type=int, default=10)
@@ -154,16 +156,16 @@ def main(argv: list[str] | None = None) -> int:
     test = (args.train_frames, n_frames - 1)
     t0 = time.perf_counter()
     scene_cfg = dict(cameras=args.cameras, people=args.people, frames=n_frames,
-                     width=args.width, height=args.height, seed=SEED)
+                     width=args.width, height=args.height, seed=args.seed)
     if not _same_scene(site, scene_cfg):
         shutil.rmtree(site, ignore_errors=True)  # a scene of other settings: start over
         write_scene(site, SceneConfig(**scene_cfg))
     print(f"# site {site}: {args.cameras} cameras, {args.people} people, {args.train_frames} "
-          f"train + {args.test_frames} test frames, {args.width}x{args.height}, seed {SEED} "
+          f"train + {args.test_frames} test frames, {args.width}x{args.height}, seed {args.seed} "
           f"({time.perf_counter() - t0:.0f} s)")
     print(f"# machine: {platform.processor() or platform.machine()}, torch "
           f"{torch.__version__}, {torch.get_num_threads()} threads, device {dev}")
-    base = TrainConfig(seed=SEED % 1000, frames=args.train_frames)
+    base = TrainConfig(seed=args.seed % 1000, frames=args.train_frames)
     base = dataclasses.replace(
         base,
         gs=dataclasses.replace(base.gs, iterations=args.iterations,
