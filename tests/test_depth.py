@@ -73,15 +73,23 @@ def test_cardboard_fills_columns_without_ground_from_the_nearest() -> None:
     assert not cardboard_depth(lab2, gd).any()
 
 
-def test_cardboard_with_camera_is_a_vertical_board_through_the_foot() -> None:
-    cam = _camera()
-    gd = ground_depth_map(cam, GroundArea((-20, 20), (-5, 40)))
-    # a flat person: the rectangle x in [-0.3, 0.3], z in [0, 1.7] on the plane y = 2
+def _flat_person(cam: Camera, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """The rectangle x in [-0.3, 0.3], z in [0, height] m on the plane y = 2 m, seen by cam.
+
+    Returns (labels (H, W) int32, 1 on the person; hit (H * W, 3) each pixel's ray hit on
+    the plane, metres).
+    """
     o, dirs = pixel_rays(pixel_grid(H, W), cam)
     s = (2.0 - o[1]) / dirs[:, 1]
     hit = o + dirs * s[:, None]
-    on = (np.abs(hit[:, 0]) <= 0.3) & (hit[:, 2] >= 0) & (hit[:, 2] <= 1.7)
-    lab = on.reshape(H, W).astype(np.int32)
+    on = (np.abs(hit[:, 0]) <= 0.3) & (hit[:, 2] >= 0) & (hit[:, 2] <= height)
+    return on.reshape(H, W).astype(np.int32), hit
+
+
+def test_cardboard_with_camera_is_a_vertical_board_through_the_foot() -> None:
+    cam = _camera()
+    gd = ground_depth_map(cam, GroundArea((-20, 20), (-5, 40)))
+    lab, _ = _flat_person(cam, 1.7)
     assert lab.sum() > 50
     d = cardboard_depth(lab, gd, window=0, cam=cam, offset=0.0)
     r, c = np.nonzero(lab)
@@ -104,11 +112,7 @@ def test_board_height_is_the_height_of_the_pixel_on_its_board() -> None:
     gd = ground_depth_map(cam, GroundArea((-20, 20), (-5, 40)))
     # a flat person 1.7 m tall on the plane y = 2: its top pixels stand ~1.7 m high, its
     # feet ~0 m; a second, taller "person" (2.6 m) merged above it reads above 2 m
-    o, dirs = pixel_rays(pixel_grid(H, W), cam)
-    s = (2.0 - o[1]) / dirs[:, 1]
-    hit = o + dirs * s[:, None]
-    on = (np.abs(hit[:, 0]) <= 0.3) & (hit[:, 2] >= 0) & (hit[:, 2] <= 2.6)
-    lab = on.reshape(H, W).astype(np.int32)
+    lab, hit = _flat_person(cam, 2.6)
     d = cardboard_depth(lab, gd, window=0, cam=cam, offset=0.0)
     h = board_height(d, cam)
     z = hit[:, 2].reshape(H, W)
