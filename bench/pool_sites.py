@@ -7,7 +7,9 @@
 Reads each ``DIR/results.json`` and prints, for the last loop of ``--run`` against
 cardboard depth and against the first untrained initialisation, the MODA and misalignment
 differences over the pooled test frames with a 95 % paired bootstrap interval (frames of
-different sites are kept apart; each site contributes all of its test frames).
+different sites are kept apart; each site contributes all of its test frames). When every
+site also holds the gate-off MODA (``per_frame_nogate``), ``last-noGate`` is the same loop
+without the detector's consistency gate, and the gate's own share is printed too.
 """
 
 from __future__ import annotations
@@ -26,16 +28,23 @@ from train_bench import _ci, _totals, paired_ci  # noqa: E402
 
 def pooled(dirs: list[Path], run: str) -> dict[str, dict]:
     """Per-frame rows of the last ``run`` loop, cardboard and untrained, over all sites."""
-    rows: dict[str, list[np.ndarray]] = {"last": [], "cardboard": [], "untrained": []}
+    rows: dict[str, list[np.ndarray]] = {"last": [], "cardboard": [], "untrained": [],
+                                         "last-noGate": []}
     for i, d in enumerate(dirs):
         res = json.loads((d / "results.json").read_text())
         if not res.get(run):
             raise SystemExit(f"pool_sites: {d / 'results.json'} has no {run!r} run")
-        for key, rec in (("last", res[run][-1]), ("cardboard", res["cardboard"][0]),
-                         ("untrained", res["untrained"][0])):
-            r = np.asarray(rec["per_frame"], float)
+        last = res[run][-1]
+        pairs = [("last", last["per_frame"]), ("cardboard", res["cardboard"][0]["per_frame"]),
+                 ("untrained", res["untrained"][0]["per_frame"])]
+        if last.get("per_frame_nogate"):
+            pairs.append(("last-noGate", last["per_frame_nogate"]))
+        for key, per in pairs:
+            r = np.asarray(per, float)
             r[:, 0] += 1_000_000 * i  # frame numbers of different sites stay distinct
             rows[key].append(r)
+    if len(rows["last-noGate"]) != len(dirs):  # not every site has it: leave it out
+        del rows["last-noGate"]
     return {k: {"per_frame": np.concatenate(v)} for k, v in rows.items()}
 
 
@@ -46,14 +55,18 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     p = pooled(args.dirs, args.run)
     n = len(p["last"]["per_frame"])
-    for key in ("last", "cardboard", "untrained"):
+    for key in p:
         moda, mis = _totals(p[key]["per_frame"])
-        print(f"{key:<10} MODA {moda:6.2f}  misalignment {mis:.3f} m  ({n} frames, "
+        print(f"{key:<11} MODA {moda:6.2f}  misalignment {mis:.3f} m  ({n} frames, "
               f"{int(p[key]['per_frame'][:, 4].sum())} people, {len(args.dirs)} sites)")
     for base in ("cardboard", "untrained"):
         c = paired_ci(p["last"], p[base])
         print(f"# last {args.run} loop - {base}: MODA {_ci(c['moda'], '.2f')}, misalignment "
               f"{_ci(c['misalignment_m'], '.3f')} m (95 % paired bootstrap over frames)")
+    if "last-noGate" in p:
+        for a, b in (("last-noGate", "cardboard"), ("last", "last-noGate")):
+            c = paired_ci(p[a], p[b])
+            print(f"# {a} - {b}: MODA {_ci(c['moda'], '.2f')}")
     return 0
 
 

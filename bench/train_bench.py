@@ -1,6 +1,7 @@
 """Training benchmark: label-free training on a synthetic site, per-loop figures.
 
     python bench/train_bench.py [--out-dir /tmp/dchm_train_bench] [--loops 3] [--quick]
+    python bench/train_bench.py --out-dir DIR --reevaluate   # re-score DIR's trained loops
 
 Generates a site (6 cameras, 20 people, 10 training frames + 30 test frames, seed 20261213,
 used nowhere else), then prints per loop, for
@@ -16,6 +17,13 @@ cross-view misalignment of one person's points (metres, test split), test-split 
 the service's localisation (``dchm.pipeline.Detector``, background-subtraction masks), and
 the timings: seconds per frame of GS optimisation and per loop, on this machine.
 Ground truth is used for the figures only, never for training.
+
+MODA is the detector's with the service's defaults, which include the consistency gate
+(``dchm.consistency``: per mask, cardboard depth where the other views confirm it better
+than the network's); ``noGate`` is the same network with the gate off, so that the network
+alone and the gate's share can be told apart. ``--reevaluate`` re-scores the loops already
+trained in ``--out-dir`` (``*.work/loop{k}.onnx``, training figures from their
+``log.json``) with the current detector, without training again.
 
 The closing checks compare on the same test frames, with a 95 % paired bootstrap interval
 over test frames (the same resampled frames for both sides), for misalignment (mean over
@@ -53,6 +61,7 @@ def row(method: str, rec: dict) -> str:
             f"misalign {_f(rec.get('misalignment_m'))} m  "
             f"netAbsRel {_f(rec.get('depth_absrel'))}  "
             f"MODA {_f(rec.get('moda'), '.2f')}  "
+            f"noGate {_f(rec.get('moda_nogate'), '.2f')}  "
             f"GS {_f(rec.get('gs_seconds_per_frame'), '.1f')} s/frame  "
             f"loop {_f(rec.get('loop_seconds'), '.0f')} s")
 
@@ -97,14 +106,75 @@ def _ci(t: tuple, fmt: str) -> str:
     return f"{t[0]:+{fmt}} [{t[1]:+{fmt}}, {t[2]:+{fmt}}]"
 
 
-def evaluate_provider(site: Path, test: tuple[int, int], depth, point_step: int) -> dict:
-    """Test-split misalignment, depth AbsRel and MODA of a depth provider, same masks."""
+def evaluate_provider(site: Path, test: tuple[int, int], depth, point_step: int,
+                      *, gate_off: bool = True) -> dict:
+    """Test-split misalignment, depth AbsRel and MODA of a depth provider, same masks.
+
+    With ``gate_off``, also ``moda_nogate`` / ``per_frame_nogate``: MODA with the
+    detector's consistency gate switched off.
+    """
+    from dchm.config import DepthConfig, DetectorConfig
     from dchm.datasets import Dataset
-    from training.loop import evaluate_depth, fit_segmenter
+    from training.loop import evaluate_depth, evaluate_moda, fit_segmenter
 
     ds = Dataset.open(site, split=list(test))
     seg = fit_segmenter(ds, ds.split("train"))
-    return evaluate_depth(ds, ds.split("test"), depth, seg, point_step=point_step)
+    out = evaluate_depth(ds, ds.split("test"), depth, seg, point_step=point_step)
+    if gate_off:
+        off = DetectorConfig(depth=DepthConfig(consistency_gate=False))
+        r = evaluate_moda(ds, ds.split("test"), depth, seg, detector_config=off)
+        out["moda_nogate"] = r["moda"]
+        out["per_frame_nogate"] = [row + out["per_frame"][i][5:]
+                                   for i, row in enumerate(r["per_frame"])]
+    return out
+
+
+def _nogate(rec: dict) -> dict:
+    """The record's gate-off MODA as a record paired_ci reads."""
+    return {"per_frame": rec["per_frame_nogate"]}
+
+
+TRAINING_FIELDS = ("loop", "frames", "device", "valid_fraction", "pseudo_absrel",
+                   "gs_seconds_per_frame", "finetune_lr", "finetune", "finetune_seconds",
+                   "compensation_added", "compensation_seconds", "loop_seconds")
+
+
+def report(results: dict[str, list[dict]]) -> None:
+    """The closing checks: loop-over-loop trends and paired intervals against baselines."""
+    sp = results.get("superpixel", [])
+    if not sp:
+        return
+    v = [r["valid_fraction"] for r in sp]
+    m = [r.get("misalignment_m") for r in sp]
+    grows = all(b >= a for a, b in zip(v, v[1:], strict=False))
+    print(f"# valid fraction grows loop over loop: {grows} {[round(x, 3) for x in v]}")
+    falls = all(x is not None for x in m) and all(
+        b <= a for a, b in zip(m, m[1:], strict=False))
+    print(f"# misalignment falls loop over loop: {falls} "
+          f"{[None if x is None else round(x, 3) for x in m]}")
+    cb = results["cardboard"][0]
+    un = [r.get("moda") for r in results["untrained"]]
+    print(f"# trained MODA {_f(sp[-1].get('moda'), '.2f')} vs cardboard "
+          f"{_f(cb.get('moda'), '.2f')}: beats cardboard = "
+          f"{sp[-1].get('moda', -1e9) > cb.get('moda', 1e9)}; untrained "
+          f"{[round(x, 2) for x in un]}")
+    if not (sp[-1].get("per_frame") and cb.get("per_frame")):
+        return
+    vs_cb = paired_ci(sp[-1], cb)
+    vs_first = paired_ci(sp[-1], sp[0])
+    vs_un = paired_ci(sp[-1], results["untrained"][0])
+    print(f"# last loop - cardboard: MODA {_ci(vs_cb['moda'], '.2f')}, misalignment "
+          f"{_ci(vs_cb['misalignment_m'], '.3f')} m (95 % paired bootstrap over frames)")
+    print(f"# last loop - untrained s0: MODA {_ci(vs_un['moda'], '.2f')}, misalignment "
+          f"{_ci(vs_un['misalignment_m'], '.3f')} m")
+    print(f"# last loop - loop 1: MODA {_ci(vs_first['moda'], '.2f')}, misalignment "
+          f"{_ci(vs_first['misalignment_m'], '.3f')} m")
+    if sp[-1].get("per_frame_nogate"):
+        ng = _nogate(sp[-1])
+        print(f"# last loop, gate off - cardboard: MODA {_ci(paired_ci(ng, cb)['moda'], '.2f')}")
+        print(f"# last loop, gate on - gate off: MODA "
+              f"{_ci(paired_ci(sp[-1], ng)['moda'], '.2f')} "
+              f"({sp[-1].get('gate_switched', 0)} masks switched to cardboard)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -131,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-ablation", action="store_true")
     ap.add_argument("--only-ablation", action="store_true",
                     help="train only the pixel-wise ablation (baselines are still evaluated)")
+    ap.add_argument("--reevaluate", action="store_true",
+                    help="re-score the loops already trained in --out-dir; no training")
     ap.add_argument("--quick", action="store_true",
                     help="a smoke run: 3 cameras, 6 people, 3 + 1 frames, 1 loop")
     args = ap.parse_args(argv)
@@ -157,6 +229,10 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     scene_cfg = dict(cameras=args.cameras, people=args.people, frames=n_frames,
                      width=args.width, height=args.height, seed=args.seed)
+    if args.reevaluate and not _same_scene(site, scene_cfg):
+        print(f"--reevaluate: {site} holds no scene of these settings (train first)",
+              file=sys.stderr)
+        return 2
     if not _same_scene(site, scene_cfg):
         shutil.rmtree(site, ignore_errors=True)  # a scene of other settings: start over
         write_scene(site, SceneConfig(**scene_cfg))
@@ -190,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
                                                            base.metric_point_step), loop=f"s{i}"))
         print(row("untrained", results["untrained"][-1]), flush=True)
     results["cardboard"] = [evaluate_provider(site, test, CardboardDepth(),
-                                              base.metric_point_step)]
+                                              base.metric_point_step, gate_off=False)]
     print(row("cardboard", results["cardboard"][0]), flush=True)
 
     variants = [] if args.only_ablation else [("superpixel", base)]
@@ -198,44 +274,39 @@ def main(argv: list[str] | None = None) -> int:
         variants.append(("pixel-wise", dataclasses.replace(base, superpixels=False)))
     for name, cfg in variants:
         results[name] = []
+        work = out / f"{name}.work"
+
+        def scored(rec: dict, name: str = name, work: Path = work) -> dict:
+            """The training record with test figures of the current detector (gate on and
+            off) of that loop's exported network."""
+            ev = evaluate_provider(site, test, OnnxDepth(work / f"loop{rec['loop']}.onnx"),
+                                   base.metric_point_step)
+            full = {k: rec[k] for k in TRAINING_FIELDS if k in rec}
+            full.update(ev)
+            results[name].append(full)
+            print(row(name, full), flush=True)
+            return full
+
+        if args.reevaluate:
+            try:
+                recs = json.loads((work / "log.json").read_text())["loops"]
+            except (OSError, ValueError, KeyError) as exc:
+                print(f"{name:<11} skipped: {work / 'log.json'}: {exc}")
+                continue
+            for rec in recs:
+                scored(rec)
+            continue
         t_run = time.perf_counter()
         try:
             train(site, out / f"{name}.onnx", cfg, loops=args.loops, resume=False, device=dev,
-                  work_dir=out / f"{name}.work", progress=False, test_frames=test,
-                  command=f"bench/train_bench.py ({name})",
-                  on_loop=lambda r, n=name: (results[n].append(r), print(row(n, r),
-                                                                          flush=True)))
+                  work_dir=work, progress=False, test_frames=test, evaluate=False,
+                  command=f"bench/train_bench.py ({name})", on_loop=scored)
         except ValueError as exc:
             print(f"{name:<11} skipped: {exc}")
             continue
         print(f"# {name}: {time.perf_counter() - t_run:.0f} s total")
 
-    sp = results.get("superpixel", [])
-    if sp:
-        v = [r["valid_fraction"] for r in sp]
-        m = [r.get("misalignment_m") for r in sp]
-        grows = all(b >= a for a, b in zip(v, v[1:], strict=False))
-        print(f"# valid fraction grows loop over loop: {grows} {[round(x, 3) for x in v]}")
-        falls = all(x is not None for x in m) and all(
-            b <= a for a, b in zip(m, m[1:], strict=False))
-        print(f"# misalignment falls loop over loop: {falls} "
-              f"{[None if x is None else round(x, 3) for x in m]}")
-        cb = results["cardboard"][0]
-        un = [r.get("moda") for r in results["untrained"]]
-        print(f"# trained MODA {_f(sp[-1].get('moda'), '.2f')} vs cardboard "
-              f"{_f(cb.get('moda'), '.2f')}: beats cardboard = "
-              f"{sp[-1].get('moda', -1e9) > cb.get('moda', 1e9)}; untrained "
-              f"{[round(x, 2) for x in un]}")
-        if sp[-1].get("per_frame") and cb.get("per_frame"):
-            vs_cb = paired_ci(sp[-1], cb)
-            vs_first = paired_ci(sp[-1], sp[0])
-            vs_un = paired_ci(sp[-1], results["untrained"][0])
-            print(f"# last loop - cardboard: MODA {_ci(vs_cb['moda'], '.2f')}, misalignment "
-                  f"{_ci(vs_cb['misalignment_m'], '.3f')} m (95 % paired bootstrap over frames)")
-            print(f"# last loop - untrained s0: MODA {_ci(vs_un['moda'], '.2f')}, misalignment "
-                  f"{_ci(vs_un['misalignment_m'], '.3f')} m")
-            print(f"# last loop - loop 1: MODA {_ci(vs_first['moda'], '.2f')}, misalignment "
-                  f"{_ci(vs_first['misalignment_m'], '.3f')} m")
+    report(results)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
     print(f"# wrote {out / 'results.json'} ({time.perf_counter() - t0:.0f} s in all)")
     return 0

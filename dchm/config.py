@@ -149,6 +149,13 @@ class DepthConfig:
         the full-resolution cardboard depth times the network's correction ratio
         (network output / its low-resolution cardboard input, upsampled), instead of the
         upsampled low-resolution output, which smears depth across mask edges.
+    consistency_gate: with a network (not cardboard or oracle depth), each mask keeps the
+        network's depth unless the cardboard depth agrees better with the other views'
+        foreground (:func:`dchm.consistency.select_consistent_depth`; our addition, not in
+        the paper: a trained network misplaces single people in single views).
+    gate_margin: the cardboard must beat the network's cross-view agreement (fraction of
+        point-view pairs on foreground, [0, 1]) by more than this (0.1: chosen on the
+        training bench's site 20261213 among 0.05 / 0.1 / 0.2, see models/README.md).
     """
 
     kind: Literal["cardboard", "onnx", "oracle"] = "cardboard"
@@ -158,9 +165,12 @@ class DepthConfig:
     cardboard_offset: float = 0.15
     min_ground_pixels: int = 100
     full_res_refine: bool = True
+    consistency_gate: bool = True
+    gate_margin: float = 0.1
 
     def __post_init__(self) -> None:
         _choice(self, "kind", ("cardboard", "onnx", "oracle"))
+        _num(self, "gate_margin", 0, 1)
         _num(self, "cardboard_window", 0, 1000, integer=True)
         _num(self, "cardboard_half_width", 0, 5)
         _num(self, "cardboard_offset", -2, 2)

@@ -12,7 +12,9 @@ caches the resized cameras and the ground depth map, computed once per calibrati
 
 ``masks`` (when given) replace the segmenter for that frame set ("given" masks, e.g.
 ground-truth masks of a synthetic scene); ``depths`` (when given) replace the depth provider
-(oracle depth). Both are per camera name, at the calibration's image size or any size
+(oracle depth). With a depth network, each mask keeps the network's depth unless the
+cardboard depth agrees better with the other views (``config.depth.consistency_gate``,
+:mod:`dchm.consistency`). Both are per camera name, at the calibration's image size or any size
 (resized by nearest neighbour).
 """
 
@@ -34,7 +36,16 @@ from .clustering import (
     ground_nms,
 )
 from .config import DetectorConfig
-from .depth import DepthError, DepthProvider, OracleDepth, make_depth, resize_depth
+from .consistency import GateStats, select_consistent_depth
+from .depth import (
+    CardboardDepth,
+    DepthError,
+    DepthProvider,
+    OracleDepth,
+    make_depth,
+    resize_depth,
+    view_cardboard,
+)
 from .footpoint import cluster_foot_points, foot_points
 from .fusion import Gaussians, backproject_foreground, foreground_filter, height_filter
 from .geometry import ground_depth_map
@@ -51,7 +62,7 @@ __all__ = ["FrameSetError", "Detection", "DetectionResult", "Detector", "process
 
 log = logging.getLogger(__name__)
 
-STAGES = ("resize", "segment", "depth", "backproject", "filter", "match", "cluster")
+STAGES = ("resize", "segment", "depth", "gate", "backproject", "filter", "match", "cluster")
 
 
 class FrameSetError(ValueError):
@@ -75,12 +86,14 @@ class Detection:
 @dataclass
 class DetectionResult:
     """detections: best first. timings_ms: per stage (``resize, segment, depth,
-    backproject, filter, match, cluster, total``), milliseconds. masks: the label image per
+    gate, backproject, filter, match, cluster, total``), milliseconds. gate_switched: masks
+    whose depth the consistency gate replaced by the cardboard depth. masks: the label image per
     view at processing resolution (what the detector segmented)."""
 
     detections: list[Detection]
     timings_ms: dict[str, float]
     masks: dict[str, np.ndarray] = field(default_factory=dict)
+    gate_switched: int = 0
 
     def positions(self) -> np.ndarray:
         """(K, 2) float64 detection positions, metres."""
@@ -254,6 +267,13 @@ class Detector:
         tm["depth"] = _ms(t)
 
         t = time.perf_counter()
+        switched = 0
+        if depths is None and self.gated:
+            depth, stats = self.gate_depth(labels, depth)
+            switched = stats.switched
+        tm["gate"] = _ms(t)
+
+        t = time.perf_counter()
         fc = cfg.fusion
         parts = [backproject_foreground(labels[j], depth[j], cam, fc.stride,
                                         image=small[cam.name], view=j, max_depth=fc.max_depth)
@@ -279,7 +299,24 @@ class Detector:
         dets = self._cluster(g, ids)
         tm["cluster"] = _ms(t)
         tm["total"] = _ms(t_all)
-        return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)))
+        return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)), switched)
+
+    @property
+    def gated(self) -> bool:
+        """True when the consistency gate runs: a depth network (not cardboard or oracle
+        depth) and ``config.depth.consistency_gate``."""
+        return bool(self.config.depth.consistency_gate) and not isinstance(
+            self.depth, (CardboardDepth, OracleDepth))
+
+    def gate_depth(self, labels: list[np.ndarray], depth: list[np.ndarray]
+                   ) -> tuple[list[np.ndarray], GateStats]:
+        """Per mask, the network's depth or the cardboard depth, whichever the other views
+        confirm (:func:`dchm.consistency.select_consistent_depth`); processing resolution."""
+        dc = self.config.depth
+        boards = [view_cardboard(lab, self.ground_depth[j], cam, dc)
+                  for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
+        return select_consistent_depth(labels, depth, boards, self.cameras,
+                                       margin=dc.gate_margin, stride=self.config.fusion.stride)
 
     def _cluster(self, g: Gaussians, ids: np.ndarray) -> list[Detection]:
         cc = self.config.clustering

@@ -72,3 +72,23 @@ def test_pooling_keeps_sites_apart(tmp_path):
     assert len(frames) == 40 and len(np.unique(frames)) == 40
     with pytest.raises(SystemExit, match="pixel-wise"):
         pooled(dirs, "pixel-wise")
+
+
+def test_pooling_keeps_the_gate_off_rows_only_when_every_site_has_them(tmp_path):
+    worse = [[f, tp, fp + 1, fn, gt, ms, p] for f, tp, fp, fn, gt, ms, p in BASE]
+    dirs = []
+    for i in range(2):
+        d = tmp_path / f"site{i}"
+        d.mkdir()
+        last = {**_rec(BASE), "per_frame_nogate": [list(r) for r in worse]}
+        res = {"superpixel": [last], "cardboard": [_rec(BASE)], "untrained": [_rec(BASE)]}
+        (d / "results.json").write_text(json.dumps(res))
+        dirs.append(d)
+    p = pooled(dirs, "superpixel")
+    assert set(p) == {"last", "cardboard", "untrained", "last-noGate"}
+    # the gate saves one false positive per frame: +10 MODA, in every resample
+    assert paired_ci(p["last"], p["last-noGate"])["moda"] == pytest.approx((10.0, 10.0, 10.0))
+    res = json.loads((dirs[1] / "results.json").read_text())
+    del res["superpixel"][0]["per_frame_nogate"]
+    (dirs[1] / "results.json").write_text(json.dumps(res))
+    assert "last-noGate" not in pooled(dirs, "superpixel")

@@ -24,7 +24,8 @@ depth, masks and positions are read only for the logged evaluation:
   depth; the per-view ground-plane centroids (median x, y) of one person are compared
   pairwise; the mean distance over pairs and people (metres);
 * ``moda``: test-split MODA of :class:`dchm.pipeline.Detector` with the exported network
-  (:class:`dchm.depth.OnnxDepth`) and the same segmenter.
+  (:class:`dchm.depth.OnnxDepth`), the same segmenter and the service's defaults (the
+  consistency gate included, :mod:`dchm.consistency`).
 
 Resumable: with ``resume=True`` the last ``work/loop{k}.pt`` found is loaded and the loop
 continues at ``k + 1``.
@@ -124,21 +125,26 @@ def training_masks(seg, images: Mapping[str, np.ndarray]  # type: ignore[no-unty
 
 
 def evaluate_moda(ds, frames: Sequence[int], depth, segmenter,  # type: ignore[no-untyped-def]
-                  *, progress: bool = False, desc: str = "MODA") -> dict[str, Any]:
+                  *, progress: bool = False, desc: str = "MODA",
+                  detector_config=None) -> dict[str, Any]:
     """Test-split MODA (and MODP, precision, recall) of ``Detector`` with a depth provider.
 
-    ``per_frame`` holds ``[frame, TP, FP, FN, GT]`` per frame (for intervals over frames).
+    ``per_frame`` holds ``[frame, TP, FP, FN, GT]`` per frame (for intervals over frames);
+    ``gate_switched`` counts the masks the detector's consistency gate gave cardboard depth.
+    detector_config: a :class:`dchm.config.DetectorConfig` (default: the service's).
     """
     from tqdm.auto import tqdm
 
     from dchm.evaluation import evaluate_mod
     from dchm.pipeline import Detector
 
-    det = Detector(ds.calibration, segmenter=segmenter, depth=depth)
+    det = Detector(ds.calibration, config=detector_config, segmenter=segmenter, depth=depth)
     gt_rows, pred_rows = [], []
+    switched = 0
     for f in tqdm(frames, desc=desc, disable=not progress, leave=False):
         fs = ds.load_frame(f)
         res = det.detect(fs.images)
+        switched += res.gate_switched
         for d in res.detections:
             pred_rows.append([f, d.x, d.y])
         gt = ds.ground_truth(f)
@@ -152,6 +158,7 @@ def evaluate_moda(ds, frames: Sequence[int], depth, segmenter,  # type: ignore[n
         rf = evaluate_mod(gt_a[gt_a[:, 0] == f], pr_a[pr_a[:, 0] == f], frames=[f])
         per.append([int(f), rf.tp, rf.fp, rf.fn, rf.n_gt])
     out["per_frame"] = per
+    out["gate_switched"] = switched
     return out
 
 
@@ -443,13 +450,16 @@ def _write_card(net, out_path: Path, card: dict[str, Any]):  # type: ignore[no-u
 
 
 def evaluate_depth(ds, frames: Sequence[int], depth, seg, *,  # type: ignore[no-untyped-def]
-                   point_step: int = 2, progress: bool = False) -> dict[str, Any]:
+                   point_step: int = 2, progress: bool = False,
+                   detector_config=None) -> dict[str, Any]:
     """Test-split figures of a depth provider with the training segmenter.
 
     Returns ``misalignment_m`` (see :func:`misalignment`), ``depth_absrel`` (the provider's
     AbsRel on GT person pixels inside the segmenter's foreground, where the dataset has GT
     depth) and the :func:`evaluate_moda` fields (``moda``, ``modp``, ...); each
-    ``per_frame`` row is ``[frame, TP, FP, FN, GT, misalignment sum (m), pairs]``.
+    ``per_frame`` row is ``[frame, TP, FP, FN, GT, misalignment sum (m), pairs]``. The
+    depth figures are the provider's own (no consistency gate); MODA is the detector's with
+    ``detector_config`` (default: the service's, gate included).
     """
     out: dict[str, Any] = {}
     mis, pairs = 0.0, 0
@@ -478,7 +488,8 @@ def evaluate_depth(ds, frames: Sequence[int], depth, seg, *,  # type: ignore[no-
             per_mis[int(f)] = (m_ * p, p)
     out["misalignment_m"] = mis / pairs if pairs else None
     out["depth_absrel"] = ar_sum / ar_n if ar_n else None
-    out.update(evaluate_moda(ds, frames, depth, seg, progress=progress))
+    out.update(evaluate_moda(ds, frames, depth, seg, progress=progress,
+                             detector_config=detector_config))
     for row in out["per_frame"]:
         row.extend(per_mis.get(row[0], (0.0, 0)))
     return out

@@ -1,0 +1,130 @@
+"""Per-person depth selection by cross-view agreement (DESIGN.md step 3, after depth).
+
+A monocular depth network errs one person in one view at a time: measured on the training
+bench's site, most people a trained network lost were placed within about 0.3 m by the
+cardboard depth in every view, and the network moved them 0.3-1.0 m in one view. The other
+views can tell: a person placed at the right depth back-projects onto foreground in the
+views that see the spot; a misplaced one spills onto background.
+
+:func:`instance_agreement` scores one depth hypothesis per mask: the fraction of
+(point, other view) pairs, over the views that see a point, whose pixel is foreground.
+:func:`select_consistent_depth` keeps, per mask, the network's depth unless the alternative
+(the cardboard depth, which needs no learning) agrees with the other views by more than a
+margin. Pure numpy over per-view arrays; cameras at the maps' resolution.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .calibration import Camera
+from .geometry import backproject, project
+
+__all__ = ["GateStats", "instance_agreement", "select_consistent_depth"]
+
+
+@dataclass(frozen=True)
+class GateStats:
+    """What :func:`select_consistent_depth` did: masks scored and masks switched to the
+    alternative depth (totals over views)."""
+
+    instances: int
+    switched: int
+
+
+def _label_points(labels: np.ndarray, depth: np.ndarray, cam: Camera, stride: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """World points (M, 3) of the labelled pixels with depth > 0 and their labels (M,)."""
+    o = stride // 2
+    lab = labels[o::stride, o::stride]
+    dep = depth[o::stride, o::stride]
+    ok = (lab > 0) & (dep > 0) & np.isfinite(dep)
+    r, c = np.nonzero(ok)
+    uv = np.stack([c * stride + o, r * stride + o], axis=1).astype(np.float64)
+    pts = backproject(uv, dep[r, c].astype(np.float64), cam) if r.size else np.zeros((0, 3))
+    return pts, lab[r, c].astype(np.int64)
+
+
+def instance_agreement(labels: np.ndarray, depth: np.ndarray, view: int,
+                       cams: Sequence[Camera], foregrounds: Sequence[np.ndarray], *,
+                       stride: int = 2) -> dict[int, float]:
+    """Cross-view agreement of each mask of one view under one depth map.
+
+    Parameters
+    ----------
+    labels: (H, W) int labels of view ``view`` (0 = background).
+    depth: (H, W) float z-depth of that view, metres (0 = unknown).
+    view: index of the view in ``cams`` / ``foregrounds``.
+    cams: all cameras, at their maps' resolution.
+    foregrounds: per view (H_j, W_j) labels or bool (> 0 = foreground).
+    stride: pixel subsampling step.
+
+    Returns
+    -------
+    label -> agreement in [0, 1]: over the mask's points and the other views that see each
+    point (in front, inside the image), the fraction whose pixel is foreground. A mask no
+    other view sees scores NaN (no evidence either way).
+    """
+    pts, lab = _label_points(np.asarray(labels), np.asarray(depth), cams[view], stride)
+    if lab.size == 0:
+        return {}
+    n_lab = int(lab.max()) + 1
+    hits = np.zeros(n_lab)
+    seen_n = np.zeros(n_lab)
+    for j, (cam, fg) in enumerate(zip(cams, foregrounds, strict=True)):
+        if j == view:
+            continue
+        uv, z = project(pts, cam)
+        u = np.rint(np.nan_to_num(uv[:, 0], nan=-1.0))
+        v = np.rint(np.nan_to_num(uv[:, 1], nan=-1.0))
+        seen = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        on = np.zeros(lab.size, bool)
+        on[seen] = np.asarray(fg)[v[seen].astype(np.int64), u[seen].astype(np.int64)] > 0
+        seen_n += np.bincount(lab[seen], minlength=n_lab)
+        hits += np.bincount(lab[on], minlength=n_lab)
+    out = {}
+    for i in np.unique(lab):
+        out[int(i)] = float(hits[i] / seen_n[i]) if seen_n[i] > 0 else float("nan")
+    return out
+
+
+def select_consistent_depth(labels: Sequence[np.ndarray], depths: Sequence[np.ndarray],
+                            alternatives: Sequence[np.ndarray], cams: Sequence[Camera], *,
+                            margin: float, stride: int = 2
+                            ) -> tuple[list[np.ndarray], GateStats]:
+    """Per mask, the network's depth unless the alternative agrees better across views.
+
+    Parameters
+    ----------
+    labels: per view (H, W) int labels; depths: per view (H, W) float metres (the network);
+    alternatives: per view (H, W) float metres (e.g. cardboard depth); cams: the cameras.
+    margin: a mask takes the alternative when its agreement exceeds the network's by more
+        than this (fraction, [0, 1]); masks where either is NaN keep the network's depth.
+    stride: pixel subsampling step of the scoring.
+
+    Returns
+    -------
+    (per view (H, W) float32 depth maps, :class:`GateStats`). The other views' foregrounds
+    are the labels themselves; a mask's pixels are replaced as a whole.
+    """
+    if not 0.0 <= margin <= 1.0:
+        raise ValueError(f"margin must be in [0, 1], got {margin!r}")
+    out: list[np.ndarray] = []
+    n_inst = n_sw = 0
+    for j, (lab, d, alt) in enumerate(zip(labels, depths, alternatives, strict=True)):
+        a_net = instance_agreement(lab, d, j, cams, labels, stride=stride)
+        a_alt = instance_agreement(lab, alt, j, cams, labels, stride=stride)
+        res = np.asarray(d, np.float32).copy()
+        switch = [i for i, s in a_net.items()
+                  if i in a_alt and np.isfinite(s) and np.isfinite(a_alt[i])
+                  and a_alt[i] > s + margin]
+        n_inst += len(a_net)
+        n_sw += len(switch)
+        if switch:
+            m = np.isin(lab, switch)
+            res[m] = np.asarray(alt, np.float32)[m]
+        out.append(res)
+    return out, GateStats(n_inst, n_sw)
