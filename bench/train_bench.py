@@ -135,7 +135,7 @@ def _nogate(rec: dict) -> dict:
 
 
 TRAINING_FIELDS = ("loop", "frames", "device", "valid_fraction", "pseudo_absrel",
-                   "gs_seconds_per_frame", "finetune_lr", "finetune", "finetune_seconds",
+                   "gs_seconds_per_frame", "seed_gate_switched", "finetune_lr", "finetune", "finetune_seconds",
                    "compensation_added", "compensation_seconds", "loop_seconds")
 
 
@@ -195,6 +195,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="fine-tuning epochs per loop (default: FinetuneConfig)")
     ap.add_argument("--loop-lr-decay", type=float, default=None,
                     help="learning-rate factor per loop (default: TrainConfig)")
+    ap.add_argument("--seed-gate-margin", type=float, default=None,
+                    help="consistency-gate margin of the GS seeds (default: TrainConfig)")
+    ap.add_argument("--no-seed-gate", action="store_true",
+                    help="seed GS with the network's depth as it is")
     ap.add_argument("--untrained-seeds", type=int, default=3,
                     help="random initialisations of the untrained network to evaluate")
     ap.add_argument("--device", default=None)
@@ -251,8 +255,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.loop_lr_decay is not None:
         base = dataclasses.replace(base, loop_lr_decay=args.loop_lr_decay)
+    if args.no_seed_gate:
+        base = dataclasses.replace(base, seed_gate_margin=None)
+    elif args.seed_gate_margin is not None:
+        base = dataclasses.replace(base, seed_gate_margin=args.seed_gate_margin)
     print(f"# fine-tuning: {base.finetune.epochs} epochs per loop, lr {base.finetune.lr:g}, "
-          f"loop_lr_decay {base.loop_lr_decay:g}")
+          f"loop_lr_decay {base.loop_lr_decay:g}, seed gate margin {base.seed_gate_margin}")
     results: dict[str, list[dict]] = {}
 
     # Untrained network (several initialisations; the first is the one training starts

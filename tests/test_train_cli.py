@@ -43,8 +43,9 @@ def test_train_end_to_end_and_resume(scene, tmp_path, capsys):
     assert card["parameters"] > 0
     rec = card["metrics"]["per_loop"][0]
     for key in ("valid_fraction", "pseudo_absrel", "misalignment_m", "moda",
-                "gs_seconds_per_frame", "loop_seconds"):
+                "gs_seconds_per_frame", "loop_seconds", "seed_gate_switched"):
         assert key in rec
+    assert card["training"]["config"]["seed_gate_margin"] == 0.1
     assert 0.0 <= rec["valid_fraction"] <= 1.0
     # Per-frame test rows add up to the totals (the bench's bootstrap intervals use them).
     rows = np.asarray(rec["per_frame"], float)
@@ -98,3 +99,45 @@ def test_bad_loop_lr_decay_is_one_line_exit_2(tmp_path, scene, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip()
     assert "loop_lr_decay" in err and "\n" not in err
+
+
+def test_bad_seed_gate_margin_is_one_line_exit_2(tmp_path, scene, capsys):
+    rc = main(["train", "--dataset", str(scene), "--out", str(tmp_path / "m.onnx"),
+               "--seed-gate-margin", "2", "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert "seed_gate_margin" in err and "\n" not in err
+
+
+def test_network_depths_gate_a_network_that_pushes_people_back(scene):
+    """A network that puts every person 40 % too far: the gate hands the masks the other
+    views contradict back to cardboard depth; without the gate the network's depth stays."""
+    import math
+
+    import torch
+
+    from dchm.datasets import Dataset
+    from dchm.depth import view_cardboard
+    from dchm.geometry import ground_depth_map
+    from training.config import NetConfig
+    from training.depthnet import DepthNet
+    from training.loop import network_depths
+
+    ds = Dataset.open(scene)
+    fs = ds.load_frame(0)
+    calib = ds.calibration
+    ground = {c.name: ground_depth_map(c, calib.ground) for c in calib}
+    net = DepthNet(NetConfig(input_height=48, input_width=80))
+    with torch.no_grad():
+        net.out.weight.zero_()
+        net.out.bias.fill_(math.log(1.4))
+    plain, n0 = network_depths(net, fs.images, fs.masks, ground, calib)
+    gated, n1 = network_depths(net, fs.images, fs.masks, ground, calib, gate_margin=0.1)
+    assert n0 == 0 and n1 > 0
+    back = 0
+    for name, lab in fs.masks.items():
+        board = view_cardboard(lab, ground[name], calib.camera(name))
+        on = (lab > 0) & (board > 0)
+        assert np.median(plain[name][on] / board[on]) > 1.2  # pushed back
+        back += int(np.isclose(gated[name][on], board[on], rtol=1e-4).sum())
+    assert back > 0  # switched masks carry the cardboard depth

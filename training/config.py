@@ -422,6 +422,13 @@ class TrainConfig:
         3.699 / 3.668 / 3.660 m and MODA 79.17 / 82.83 / 82.67 over the loops, 0.5 gave
         3.699 / 3.717 / 3.696 m and 79.17 / 82.33 / 81.33: with a decayed rate the later
         loops barely move the network.
+    seed_gate_margin: the network depth that seeds GS (and that compensation projects)
+        goes through the detector's consistency gate first
+        (:func:`dchm.consistency.select_consistent_depth` against cardboard depth, this
+        margin; None = the network's depth as it is). 0.1, the detector's default: from the
+        bench's loop-1 networks, the loop-2 pseudo-depth valid fraction went 0.3818 ->
+        0.3860 / 0.4120 -> 0.4163 / 0.4416 -> 0.4418 on sites 20261213 / 14 / 15 and
+        AbsRel 0.0516 -> 0.0498 / 0.0396 -> 0.0396 / 0.0459 -> 0.0454.
     metric_point_step: pixel subsampling of the misalignment metric.
     backbone: optional user checkpoint (see ``training.depthnet.load_backbone``).
     """
@@ -438,12 +445,16 @@ class TrainConfig:
     compensation: bool = True
     init_from_network_first_loop: bool = True
     loop_lr_decay: float = 1.0
+    seed_gate_margin: float | None = 0.1
     metric_point_step: int = 2
     backbone: str | None = None
 
     def __post_init__(self) -> None:
         _non_negative(self, "frames", "eval_frames", "seed")
         _positive(self, "metric_point_step")
+        if self.seed_gate_margin is not None and not 0.0 <= self.seed_gate_margin <= 1.0:
+            raise TrainingConfigError("TrainConfig: field 'seed_gate_margin' must be in [0, 1] "
+                                      f"or None, got {self.seed_gate_margin!r}")
         if not 0.0 < self.loop_lr_decay <= 1.0:
             raise TrainingConfigError(
                 f"TrainConfig: field 'loop_lr_decay' must be in (0, 1], got {self.loop_lr_decay!r}")

@@ -3,7 +3,8 @@
 Per loop ``k = 1..loops``::
 
     masks (background segmenter; loop >= 2 plus compensated masks)
-      -> per-frame superpixel GS pseudo-depth (loop >= 2 seeded by the network's depth)
+      -> per-frame superpixel GS pseudo-depth (seeded by the network's depth, passed
+         through the detector's consistency gate: ``TrainConfig.seed_gate_margin``)
       -> cross-view filtering (inside ``pseudo_depth_for_frame``)
       -> fine-tune the depth network on valid pseudo-depth + ground depth
          (learning rate ``lr * loop_lr_decay ** (k - 1)``)
@@ -57,7 +58,8 @@ from .export import export_onnx
 from .finetune import finetune, make_sample, predict_depth
 
 __all__ = ["TrainReport", "train", "evaluate_moda", "evaluate_depth", "misalignment",
-           "resolve_device", "training_masks", "fit_segmenter", "gs_config_for"]
+           "resolve_device", "training_masks", "fit_segmenter", "gs_config_for",
+           "network_depths"]
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +124,35 @@ def training_masks(seg, images: Mapping[str, np.ndarray]  # type: ignore[no-unty
     masks = {n: np.asarray(seg.segment(img, n), np.int32) for n, img in images.items()}
     fgs = {n: np.asarray(seg.foreground(img, n), bool) for n, img in images.items()}
     return masks, fgs
+
+
+def network_depths(net, images: Mapping[str, np.ndarray],  # type: ignore[no-untyped-def]
+                   masks: Mapping[str, np.ndarray], ground: Mapping[str, np.ndarray],
+                   calibration: Calibration, *, device: str = "cpu",
+                   gate_margin: float | None = None) -> tuple[dict[str, np.ndarray], int]:
+    """The torch network's full-resolution depth of every view of one frame.
+
+    images: name -> (H, W, 3) uint8; masks: name -> (H, W) training labels; ground: name ->
+    (H, W) ground depth, metres. With ``gate_margin``, each mask keeps the network's depth
+    unless the cardboard depth agrees better with the other views' masks
+    (:func:`dchm.consistency.select_consistent_depth`, as the detector does).
+    Returns (name -> (H, W) float32 metres, masks switched to cardboard).
+    """
+    from dchm.consistency import select_consistent_depth
+    from dchm.depth import view_cardboard
+
+    names = list(images)
+    cams = [calibration.camera(n) for n in names]
+    out = {n: predict_depth(net, images[n], ground[n], masks[n], device=device, cam=c)
+           for n, c in zip(names, cams, strict=True)}
+    if gate_margin is None:
+        return out, 0
+    labs = [np.asarray(masks[n]) for n in names]
+    boards = [view_cardboard(lab, ground[n], c) for lab, n, c in zip(labs, names, cams,
+                                                                    strict=True)]
+    gated, st = select_consistent_depth(labs, [out[n] for n in names], boards, cams,
+                                        margin=gate_margin)
+    return dict(zip(names, gated, strict=True)), st.switched
 
 
 def evaluate_moda(ds, frames: Sequence[int], depth, segmenter,  # type: ignore[no-untyped-def]
@@ -330,12 +361,13 @@ def train(
         abs_rel_sum = 0.0
         abs_rel_n = 0
         t_gs = 0.0
+        seed_switched = 0
         for f in tqdm(train_frames, desc=f"loop {k}: GS", disable=not progress, leave=False):
             init = None
             if k >= 2 or config.init_from_network_first_loop:
-                init = {n: predict_depth(net, images[f][n], ground[n], masks[f][n], device=dev,
-                                         cam=calib.camera(n))
-                        for n in images[f]}
+                init, sw = network_depths(net, images[f], masks[f], ground, calib, device=dev,
+                                          gate_margin=config.seed_gate_margin)
+                seed_switched += sw
             t0 = time.perf_counter()
             pd = pseudo_depth_for_frame(images[f], masks[f], calib, gs_cfg, config.filter,
                                         init_depth=init, device=dev,
@@ -358,6 +390,7 @@ def train(
         rec["valid_fraction"] = n_valid / n_fg if n_fg else 0.0
         rec["pseudo_absrel"] = abs_rel_sum / abs_rel_n if abs_rel_n else None
         rec["gs_seconds_per_frame"] = t_gs / len(train_frames)
+        rec["seed_gate_switched"] = seed_switched
         # 3. fine-tune.
         t0 = time.perf_counter()
         ft = dataclasses.replace(config.finetune,
@@ -373,9 +406,8 @@ def train(
         if config.compensation:
             for f in tqdm(train_frames, desc=f"loop {k}: compensation", disable=not progress,
                           leave=False):
-                depths = {n: predict_depth(net, images[f][n], ground[n], masks[f][n],
-                                           device=dev, cam=calib.camera(n))
-                          for n in images[f]}
+                depths, _ = network_depths(net, images[f], masks[f], ground, calib, device=dev,
+                                           gate_margin=config.seed_gate_margin)
                 masks[f], st = compensate(masks[f], depths, calib, config.compensation_config,
                                           foregrounds=fgs[f])
                 added += st.total_added
