@@ -135,8 +135,9 @@ def _nogate(rec: dict) -> dict:
 
 
 TRAINING_FIELDS = ("loop", "frames", "device", "valid_fraction", "pseudo_absrel",
-                   "gs_seconds_per_frame", "seed_gate_switched", "finetune_lr", "finetune", "finetune_seconds",
-                   "compensation_added", "compensation_seconds", "loop_seconds")
+                   "gs_seconds_per_frame", "seed_gate_switched", "finetune_lr", "finetune",
+                   "finetune_seconds", "compensation_added", "compensation_seconds",
+                   "loop_seconds")
 
 
 def report(results: dict[str, list[dict]]) -> None:
@@ -196,9 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loop-lr-decay", type=float, default=None,
                     help="learning-rate factor per loop (default: TrainConfig)")
     ap.add_argument("--seed-gate-margin", type=float, default=None,
-                    help="consistency-gate margin of the GS seeds (default: TrainConfig)")
-    ap.add_argument("--no-seed-gate", action="store_true",
-                    help="seed GS with the network's depth as it is")
+                    help="consistency-gate margin of the GS seeds (default: TrainConfig, off)")
     ap.add_argument("--untrained-seeds", type=int, default=3,
                     help="random initialisations of the untrained network to evaluate")
     ap.add_argument("--device", default=None)
@@ -255,9 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.loop_lr_decay is not None:
         base = dataclasses.replace(base, loop_lr_decay=args.loop_lr_decay)
-    if args.no_seed_gate:
-        base = dataclasses.replace(base, seed_gate_margin=None)
-    elif args.seed_gate_margin is not None:
+    if args.seed_gate_margin is not None:
         base = dataclasses.replace(base, seed_gate_margin=args.seed_gate_margin)
     print(f"# fine-tuning: {base.finetune.epochs} epochs per loop, lr {base.finetune.lr:g}, "
           f"loop_lr_decay {base.loop_lr_decay:g}, seed gate margin {base.seed_gate_margin}")

@@ -45,7 +45,8 @@ def test_train_end_to_end_and_resume(scene, tmp_path, capsys):
     for key in ("valid_fraction", "pseudo_absrel", "misalignment_m", "moda",
                 "gs_seconds_per_frame", "loop_seconds", "seed_gate_switched"):
         assert key in rec
-    assert card["training"]["config"]["seed_gate_margin"] == 0.1
+    assert card["training"]["config"]["seed_gate_margin"] is None  # off by default
+    assert rec["seed_gate_switched"] == 0
     assert 0.0 <= rec["valid_fraction"] <= 1.0
     # Per-frame test rows add up to the totals (the bench's bootstrap intervals use them).
     rows = np.asarray(rec["per_frame"], float)

@@ -422,13 +422,16 @@ class TrainConfig:
         3.699 / 3.668 / 3.660 m and MODA 79.17 / 82.83 / 82.67 over the loops, 0.5 gave
         3.699 / 3.717 / 3.696 m and 79.17 / 82.33 / 81.33: with a decayed rate the later
         loops barely move the network.
-    seed_gate_margin: the network depth that seeds GS (and that compensation projects)
-        goes through the detector's consistency gate first
+    seed_gate_margin: when set, the network depth that seeds GS (and that compensation
+        projects) goes through the detector's consistency gate first
         (:func:`dchm.consistency.select_consistent_depth` against cardboard depth, this
-        margin; None = the network's depth as it is). 0.1, the detector's default: from the
-        bench's loop-1 networks, the loop-2 pseudo-depth valid fraction went 0.3818 ->
-        0.3860 / 0.4120 -> 0.4163 / 0.4416 -> 0.4418 on sites 20261213 / 14 / 15 and
-        AbsRel 0.0516 -> 0.0498 / 0.0396 -> 0.0396 / 0.0459 -> 0.0454.
+        margin). None (default) = the network's depth as it is. Measured with 0.1: from the
+        bench's loop-1 networks the loop-2 valid fraction rose slightly on three sites
+        (0.3818 -> 0.3860, 0.4120 -> 0.4163, 0.4416 -> 0.4418), but whole 3-loop runs on
+        sites 20261213 / 14 gave valid 0.381 / 0.379 / 0.380 and 0.410 / 0.420 / 0.418,
+        misalignment 3.584 / 3.585 / 3.740 m and 2.278 / 2.326 / 2.368 m (off: 3.699 /
+        3.668 / 3.660 and 2.297 / 2.300 / 2.294 m): the loop-over-loop trends broke on
+        both, so it stays off.
     metric_point_step: pixel subsampling of the misalignment metric.
     backbone: optional user checkpoint (see ``training.depthnet.load_backbone``).
     """
@@ -445,7 +448,7 @@ class TrainConfig:
     compensation: bool = True
     init_from_network_first_loop: bool = True
     loop_lr_decay: float = 1.0
-    seed_gate_margin: float | None = 0.1
+    seed_gate_margin: float | None = None
     metric_point_step: int = 2
     backbone: str | None = None
 

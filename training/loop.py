@@ -3,8 +3,8 @@
 Per loop ``k = 1..loops``::
 
     masks (background segmenter; loop >= 2 plus compensated masks)
-      -> per-frame superpixel GS pseudo-depth (seeded by the network's depth, passed
-         through the detector's consistency gate: ``TrainConfig.seed_gate_margin``)
+      -> per-frame superpixel GS pseudo-depth (seeded by the network's depth; optionally
+         through the detector's consistency gate, ``TrainConfig.seed_gate_margin``)
       -> cross-view filtering (inside ``pseudo_depth_for_frame``)
       -> fine-tune the depth network on valid pseudo-depth + ground depth
          (learning rate ``lr * loop_lr_decay ** (k - 1)``)

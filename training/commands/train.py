@@ -25,10 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-lr-decay", type=float, default=None, metavar="F",
                    help="loop k fine-tunes at lr * F**(k-1) (default 1: no decay)")
     p.add_argument("--seed-gate-margin", type=float, default=None, metavar="F",
-                   help="consistency-gate margin of the network depth that seeds GS "
-                        "(default 0.1)")
-    p.add_argument("--no-seed-gate", action="store_true",
-                   help="seed GS with the network's depth as it is (no consistency gate)")
+                   help="pass the network depth that seeds GS through the consistency "
+                        "gate with this margin (default: off)")
     p.add_argument("--iterations", type=int, default=None, help="GS iterations per frame")
     p.add_argument("--processing-width", type=int, default=None,
                    help="GS processing width in pixels")
@@ -68,9 +66,7 @@ def run(args: argparse.Namespace) -> int:
                       init_from_network_first_loop=not args.paper_first_loop)
     if args.loop_lr_decay is not None:
         cfg = dataclasses.replace(cfg, loop_lr_decay=args.loop_lr_decay)
-    if args.no_seed_gate:
-        cfg = dataclasses.replace(cfg, seed_gate_margin=None)
-    elif args.seed_gate_margin is not None:
+    if args.seed_gate_margin is not None:
         cfg = dataclasses.replace(cfg, seed_gate_margin=args.seed_gate_margin)
     if args.epochs is not None:
         cfg = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune,
@@ -118,8 +114,7 @@ def _command(args: argparse.Namespace) -> str:
     if args.input_size:
         parts += ["--input-size", *map(str, args.input_size)]
     for flag, on in (("--no-superpixels", args.no_superpixels),
-                     ("--no-compensation", args.no_compensation), ("--no-eval", args.no_eval),
-                     ("--no-seed-gate", args.no_seed_gate)):
+                     ("--no-compensation", args.no_compensation), ("--no-eval", args.no_eval)):
         if on:
             parts.append(flag)
     return " ".join(shlex.quote(p) for p in parts)
