@@ -94,20 +94,16 @@ def test_bad_out_suffix(tmp_path, scene, capsys):
     assert ".onnx" in capsys.readouterr().err
 
 
-def test_bad_loop_lr_decay_is_one_line_exit_2(tmp_path, scene, capsys):
+@pytest.mark.parametrize(("flag", "value", "field"), [
+    ("--loop-lr-decay", "0", "loop_lr_decay"),
+    ("--seed-gate-margin", "2", "seed_gate_margin"),
+])
+def test_bad_training_setting_is_one_line_exit_2(tmp_path, scene, capsys, flag, value, field):
     rc = main(["train", "--dataset", str(scene), "--out", str(tmp_path / "m.onnx"),
-               "--loop-lr-decay", "0", "--no-progress"])
+               flag, value, "--no-progress"])
     assert rc == 2
     err = capsys.readouterr().err.strip()
-    assert "loop_lr_decay" in err and "\n" not in err
-
-
-def test_bad_seed_gate_margin_is_one_line_exit_2(tmp_path, scene, capsys):
-    rc = main(["train", "--dataset", str(scene), "--out", str(tmp_path / "m.onnx"),
-               "--seed-gate-margin", "2", "--no-progress"])
-    assert rc == 2
-    err = capsys.readouterr().err.strip()
-    assert "seed_gate_margin" in err and "\n" not in err
+    assert field in err and "\n" not in err
 
 
 def test_network_depths_gate_a_network_that_pushes_people_back(scene):
