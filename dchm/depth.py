@@ -415,14 +415,23 @@ class OnnxDepth:
                              depth_config=self.config, cardboard=cardboard)[None]
 
     def estimate(self, image: np.ndarray, cam: Camera, *, ground_depth: np.ndarray,
-                 mask: np.ndarray) -> np.ndarray:
+                 mask: np.ndarray, cardboard: np.ndarray | None = None) -> np.ndarray:
+        """Depth (H, W) float32 metres of one view.
+
+        cardboard: optional (H, W) cardboard depth of this view, metres, made with this
+        provider's settings (``view_cardboard(mask, ground_depth, cam, self.config)``),
+        when the caller already has it; computed here otherwise.
+        """
         shape = (cam.height, cam.width)
         _check_map(image[..., 0], shape, f"image {cam.name!r}")
         _check_map(ground_depth, shape, f"ground_depth {cam.name!r}")
         _check_map(mask, shape, f"mask {cam.name!r}")
         extra = list(self.card["extra_channels"])
-        board = view_cardboard(mask, ground_depth, cam, self.config) \
-            if "cardboard" in extra else None
+        board = None
+        if "cardboard" in extra:
+            board = (_check_map(cardboard, shape, f"cardboard {cam.name!r}")
+                     if cardboard is not None else
+                     view_cardboard(mask, ground_depth, cam, self.config))
         x = self.prepare(image, ground_depth, mask, cam, board)
         (y,) = self.session.run([self.output_name], {self.input_name: x})
         y = np.asarray(y, np.float32)

@@ -41,6 +41,7 @@ from .depth import (
     CardboardDepth,
     DepthError,
     DepthProvider,
+    OnnxDepth,
     OracleDepth,
     make_depth,
     resize_depth,
@@ -196,8 +197,17 @@ class Detector:
         return out
 
     def estimate_depth(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
-                       depths: Mapping[str, np.ndarray] | None = None) -> list[np.ndarray]:
-        """Depth maps at processing resolution (metres), one per camera."""
+                       depths: Mapping[str, np.ndarray] | None = None,
+                       boards: list[np.ndarray] | None = None) -> list[np.ndarray]:
+        """Depth maps at processing resolution (metres), one per camera.
+
+        boards: optional cardboard depth per camera (:meth:`cardboards`), handed to an
+        :class:`~dchm.depth.OnnxDepth` with the same cardboard settings so that it does not
+        compute them again.
+        """
+        share = boards is not None and isinstance(self.depth, OnnxDepth) and all(
+            getattr(self.depth.config, f) == getattr(self.config.depth, f)
+            for f in ("cardboard_window", "cardboard_half_width", "cardboard_offset"))
         out = []
         for j, cam in enumerate(self.cameras):
             if depths is not None:
@@ -209,8 +219,13 @@ class Detector:
             if isinstance(self.depth, OracleDepth) and cam.name not in self.depth.depths:
                 raise FrameSetError(f"camera {cam.name!r}: oracle depth needs depths with the "
                                     "frame set")
-            d = self.depth.estimate(images[cam.name], cam, ground_depth=self.ground_depth[j],
-                                    mask=labels[j])
+            if share:
+                d = self.depth.estimate(images[cam.name], cam,  # type: ignore[call-arg]
+                                        ground_depth=self.ground_depth[j], mask=labels[j],
+                                        cardboard=boards[j])  # type: ignore[index]
+            else:
+                d = self.depth.estimate(images[cam.name], cam,
+                                        ground_depth=self.ground_depth[j], mask=labels[j])
             out.append(np.asarray(d, np.float32))
         return out
 
@@ -263,13 +278,15 @@ class Detector:
             return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)))
 
         t = time.perf_counter()
-        depth = self.estimate_depth(small, labels, depths)
+        gate = depths is None and self.gated
+        boards = self.cardboards(labels) if gate else None
+        depth = self.estimate_depth(small, labels, depths, boards)
         tm["depth"] = _ms(t)
 
         t = time.perf_counter()
         switched = 0
-        if depths is None and self.gated:
-            depth, stats = self.gate_depth(labels, depth)
+        if boards is not None:
+            depth, stats = self.gate_depth(labels, depth, boards)
             switched = stats.switched
         tm["gate"] = _ms(t)
 
@@ -308,15 +325,22 @@ class Detector:
         return bool(self.config.depth.consistency_gate) and not isinstance(
             self.depth, (CardboardDepth, OracleDepth))
 
-    def gate_depth(self, labels: list[np.ndarray], depth: list[np.ndarray]
+    def cardboards(self, labels: list[np.ndarray]) -> list[np.ndarray]:
+        """Cardboard depth per camera at processing resolution (``config.depth`` settings)."""
+        return [view_cardboard(lab, self.ground_depth[j], cam, self.config.depth)
+                for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
+
+    def gate_depth(self, labels: list[np.ndarray], depth: list[np.ndarray],
+                   boards: list[np.ndarray] | None = None
                    ) -> tuple[list[np.ndarray], GateStats]:
-        """Per mask, the network's depth or the cardboard depth, whichever the other views
-        confirm (:func:`dchm.consistency.select_consistent_depth`); processing resolution."""
-        dc = self.config.depth
-        boards = [view_cardboard(lab, self.ground_depth[j], cam, dc)
-                  for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
+        """Per mask, the network's depth or the cardboard depth (``boards``, default
+        :meth:`cardboards`), whichever the other views confirm
+        (:func:`dchm.consistency.select_consistent_depth`); processing resolution."""
+        if boards is None:
+            boards = self.cardboards(labels)
         return select_consistent_depth(labels, depth, boards, self.cameras,
-                                       margin=dc.gate_margin, stride=self.config.fusion.stride)
+                                       margin=self.config.depth.gate_margin,
+                                       stride=self.config.fusion.stride)
 
     def _cluster(self, g: Gaussians, ids: np.ndarray) -> list[Detection]:
         cc = self.config.clustering

@@ -234,6 +234,30 @@ def test_onnx_input_channels_follow_the_card(tmp_path: Path) -> None:
     assert x[0, 4, :, :20].min() == 1.0 and x[0, 4, :, 20:].max() == 0.0
 
 
+def test_onnx_uses_a_cardboard_the_caller_already_has(tmp_path: Path) -> None:
+    from dchm.depth import view_cardboard
+
+    cam = _camera()
+    gd = ground_depth_map(cam, GroundArea((-20, 20), (-5, 40)))
+    # output = the cardboard channel: the network keeps the cardboard depth as it is
+    path = _write_model(tmp_path, channel=5, mul=1.0, output="metric", depth_scale=10.0,
+                        extra=["ground_depth", "mask", "cardboard"])
+    prov = OnnxDepth(path)
+    img = np.zeros((H, W, 3), np.uint8)
+    mask = np.zeros((H, W), np.int32)
+    mask[25:50, 30:40] = 1
+    board = view_cardboard(mask, gd, cam, prov.config)
+    assert (board[mask > 0] > 0).all()
+    own = prov.estimate(img, cam, ground_depth=gd, mask=mask)
+    given = prov.estimate(img, cam, ground_depth=gd, mask=mask, cardboard=board)
+    np.testing.assert_array_equal(own, given)
+    # the handed-in map is the one used: a board twice as far gives twice the depth
+    far = prov.estimate(img, cam, ground_depth=gd, mask=mask, cardboard=2.0 * board)
+    np.testing.assert_allclose(far[mask > 0], 2.0 * own[mask > 0], rtol=1e-5)
+    with pytest.raises(DepthError, match="cardboard"):
+        prov.estimate(img, cam, ground_depth=gd, mask=mask, cardboard=board[:-1])
+
+
 def test_card_errors(tmp_path: Path) -> None:
     path = _write_model(tmp_path, channel=0, mul=1.0, output="metric", depth_scale=1.0,
                         extra=[])
