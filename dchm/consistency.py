@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .calibration import Camera
-from .geometry import backproject, project
+from .fusion import backproject_foreground, foreground_votes
 
 __all__ = ["GateStats", "instance_agreement", "select_consistent_depth"]
 
@@ -33,19 +33,6 @@ class GateStats:
 
     instances: int
     switched: int
-
-
-def _label_points(labels: np.ndarray, depth: np.ndarray, cam: Camera, stride: int
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """World points (M, 3) of the labelled pixels with depth > 0 and their labels (M,)."""
-    o = stride // 2
-    lab = labels[o::stride, o::stride]
-    dep = depth[o::stride, o::stride]
-    ok = (lab > 0) & (dep > 0) & np.isfinite(dep)
-    r, c = np.nonzero(ok)
-    uv = np.stack([c * stride + o, r * stride + o], axis=1).astype(np.float64)
-    pts = backproject(uv, dep[r, c].astype(np.float64), cam) if r.size else np.zeros((0, 3))
-    return pts, lab[r, c].astype(np.int64)
 
 
 def instance_agreement(labels: np.ndarray, depth: np.ndarray, view: int,
@@ -68,23 +55,15 @@ def instance_agreement(labels: np.ndarray, depth: np.ndarray, view: int,
     point (in front, inside the image), the fraction whose pixel is foreground. A mask no
     other view sees scores NaN (no evidence either way).
     """
-    pts, lab = _label_points(np.asarray(labels), np.asarray(depth), cams[view], stride)
-    if lab.size == 0:
+    g = backproject_foreground(np.asarray(labels), np.asarray(depth), cams[view], stride,
+                               view=view)
+    if len(g) == 0:
         return {}
+    rejections, confirmations = foreground_votes(g, cams, foregrounds)
+    lab = g.label.astype(np.int64)
     n_lab = int(lab.max()) + 1
-    hits = np.zeros(n_lab)
-    seen_n = np.zeros(n_lab)
-    for j, (cam, fg) in enumerate(zip(cams, foregrounds, strict=True)):
-        if j == view:
-            continue
-        uv, z = project(pts, cam)
-        u = np.rint(np.nan_to_num(uv[:, 0], nan=-1.0))
-        v = np.rint(np.nan_to_num(uv[:, 1], nan=-1.0))
-        seen = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-        on = np.zeros(lab.size, bool)
-        on[seen] = np.asarray(fg)[v[seen].astype(np.int64), u[seen].astype(np.int64)] > 0
-        seen_n += np.bincount(lab[seen], minlength=n_lab)
-        hits += np.bincount(lab[on], minlength=n_lab)
+    hits = np.bincount(lab, weights=confirmations, minlength=n_lab)
+    seen_n = np.bincount(lab, weights=rejections + confirmations, minlength=n_lab)
     out = {}
     for i in np.unique(lab):
         out[int(i)] = float(hits[i] / seen_n[i]) if seen_n[i] > 0 else float("nan")

@@ -13,7 +13,8 @@ import numpy as np
 from .calibration import Camera
 from .geometry import backproject, project
 
-__all__ = ["Gaussians", "backproject_foreground", "foreground_filter", "height_filter"]
+__all__ = ["Gaussians", "backproject_foreground", "foreground_filter", "foreground_votes",
+           "height_filter"]
 
 
 @dataclass
@@ -104,37 +105,24 @@ def height_filter(g: Gaussians, min_height: float, max_height: float) -> np.ndar
     return (z >= min_height) & (z <= max_height)
 
 
-def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence[np.ndarray],
-                      *, dilation: int = 0, max_rejections: int = 0,
-                      confirm_weight: float = 0.0) -> np.ndarray:
-    """Cross-view foreground filter (DESIGN.md step 5).
+def foreground_votes(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence[np.ndarray],
+                     *, dilation: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Per Gaussian, how many other views reject and confirm it (DESIGN.md step 5).
 
     Each Gaussian is projected into every view other than its source. A view *rejects* it
     when the point lies in front of that camera, inside its image, and on a background pixel
-    of that view's foreground (dilated by ``dilation`` px, since depth is imperfect), and
-    *confirms* it when that pixel is foreground. Views that do not see the point (outside the
-    image, behind) do neither. A point survives when
-    ``rejections <= max_rejections + confirm_weight * confirmations``. Occlusion is not
-    modelled otherwise (a point hidden behind a person lands on foreground anyway).
+    of that view's foreground (dilated by ``dilation`` px), and *confirms* it when that pixel
+    is foreground. Views that do not see the point (outside the image, behind) do neither.
 
-    Parameters
-    ----------
-    cams: the cameras, index = view index of ``g.view``.
-    foregrounds: per view (H, W) bool or labels (> 0 = foreground), at that camera's size.
-    max_rejections: keep a point rejected by at most this many views (paper: 0).
-    confirm_weight: each view that sees the point on its foreground excuses this many
-        rejections (static occluders, lamp posts or awnings, hide people from some views,
-        which then "see" background there); 0 is the paper's rule.
-
-    Returns
-    -------
-    (N,) bool keep mask.
+    cams: the cameras, index = view index of ``g.view``; foregrounds: per view (H, W) bool
+    or labels (> 0 = foreground), at that camera's size.
+    Returns (rejections (N,) int32, confirmations (N,) int32).
     """
     n = len(g)
     rejections = np.zeros(n, np.int32)
     confirmations = np.zeros(n, np.int32)
     if n == 0:
-        return np.zeros(0, bool)
+        return rejections, confirmations
     kernel = (cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation + 1, 2 * dilation + 1))
               if dilation > 0 else None)
     for j, (cam, fg) in enumerate(zip(cams, foregrounds, strict=True)):
@@ -154,4 +142,35 @@ def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequenc
         bg = m[v[seen].astype(np.int64), u[seen].astype(np.int64)] == 0
         rejections[si[bg]] += 1
         confirmations[si[~bg]] += 1
+    return rejections, confirmations
+
+
+def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence[np.ndarray],
+                      *, dilation: int = 0, max_rejections: int = 0,
+                      confirm_weight: float = 0.0) -> np.ndarray:
+    """Cross-view foreground filter (DESIGN.md step 5).
+
+    Views reject or confirm each Gaussian as :func:`foreground_votes` counts them. A point
+    survives when ``rejections <= max_rejections + confirm_weight * confirmations``.
+    Occlusion is not modelled otherwise (a point hidden behind a person lands on foreground
+    anyway).
+
+    Parameters
+    ----------
+    cams: the cameras, index = view index of ``g.view``.
+    foregrounds: per view (H, W) bool or labels (> 0 = foreground), at that camera's size.
+    dilation: the other view's foreground is dilated by this many pixels (depth is
+        imperfect).
+    max_rejections: keep a point rejected by at most this many views (paper: 0).
+    confirm_weight: each view that sees the point on its foreground excuses this many
+        rejections (static occluders, lamp posts or awnings, hide people from some views,
+        which then "see" background there); 0 is the paper's rule.
+
+    Returns
+    -------
+    (N,) bool keep mask.
+    """
+    if len(g) == 0:
+        return np.zeros(0, bool)
+    rejections, confirmations = foreground_votes(g, cams, foregrounds, dilation=dilation)
     return rejections <= max_rejections + confirm_weight * confirmations
