@@ -29,6 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="dchm", description="Label-free multi-camera pedestrian detection (DCHM)."
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"dchm {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, modname in COMMANDS.items():
         try:

@@ -1,40 +1,63 @@
-"""One frame set through the service's pipeline, without HTTP.
+"""One frame set through the service's pipeline, without HTTP: parse once, then detect.
 
-:func:`detect_parts` takes the parts of a ``POST /detect`` body (see :mod:`service.forms`
-for the names) and returns plain data; the route adds the transport (admission, worker
-thread, timings of parsing and queueing, the JSON model).
+:func:`parse_detect` turns the parts of a ``POST /detect`` body (see :mod:`service.forms`
+for the names) into a :class:`DetectRequest`, checking everything that needs no decoding
+(scene or calibration, choices, part names, every header's format and size);
+:func:`run_detect` decodes the views and runs the scene's detector; :func:`detect_parts`
+is both. The route adds the transport (admission, worker thread, parse and queue timings).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
+from .errors import ServiceInputError, UnknownScene
 from .forms import (
     DEPTHS,
     METHODS,
     SEGMENTERS,
     Parts,
+    check_parts,
     decode_images,
     decode_views,
     parse_calibration,
     parse_choice,
+    parse_model_name,
     split_parts,
 )
-from .runtime import Runtime, ServiceInputError, run_detector
+from .runtime import Runtime, run_detector
+from .state import SceneState
 
-__all__ = ["UnknownScene", "FrameSetResult", "detect_parts"]
+if TYPE_CHECKING:
+    from dchm.calibration import Calibration
+    from dchm.pipeline import Detection
+
+__all__ = ["UnknownScene", "DetectRequest", "FrameSetResult", "parse_detect", "run_detect",
+           "detect_parts"]
 
 
-class UnknownScene(LookupError):
-    """The ``scene`` field names no registered scene (answered 404)."""
+@dataclass(frozen=True)
+class DetectRequest:
+    """A ``POST /detect`` body, validated: the scene (or ``None`` for an ad-hoc
+    calibration), the calibration and choices that serve it, and the file parts grouped by
+    kind (``images``, ``mask_``, ``depth_``, ``background_``), every header already checked."""
+
+    scene: SceneState | None
+    calibration: Calibration
+    segmenter: str
+    depth: str
+    method: str
+    depth_model: str | None
+    groups: dict[str, dict[str, bytes]]
 
 
 @dataclass
 class FrameSetResult:
-    """detections: ``[(x_m, y_m, confidence, views)]``; timings_ms: decode + the detector's
-    stages (its ``total`` renamed ``detector_total``); the choices that served it."""
+    """detections: the detector's (best first); timings_ms: decode + the detector's stages
+    (its ``total`` renamed ``detector_total``); the choices that served it."""
 
-    detections: list[tuple[float, float, float, list[str]]]
+    detections: list[Detection]
     timings_ms: dict[str, float]
     scene: str | None
     model: str | None
@@ -44,14 +67,12 @@ class FrameSetResult:
     cameras: list[str]
 
 
-def detect_parts(runtime: Runtime, parts: Parts) -> FrameSetResult:
-    """Validate, decode and detect one frame set given as request parts.
+def parse_detect(runtime: Runtime, parts: Parts) -> DetectRequest:
+    """Validate a ``POST /detect`` body without decoding any image.
 
-    The whole of ``POST /detect`` but the transport: the route runs it in a worker thread,
-    and :class:`service.replay.LocalBackend` calls it in process, so both give the same
-    answer for the same files. Raises :class:`UnknownScene` and
-    :class:`~service.runtime.ServiceInputError`.
+    Raises :class:`UnknownScene` (404) and :class:`~service.errors.ServiceInputError` (422).
     """
+    limits = runtime.settings
     scene_id = parts.text("scene")
     cal_text = parts.text("calibration")
     if scene_id and cal_text is not None:
@@ -59,51 +80,69 @@ def detect_parts(runtime: Runtime, parts: Parts) -> FrameSetResult:
     if scene_id:
         state = runtime.store.get(scene_id)
         if state is None:
-            raise UnknownScene(f"unknown scene {scene_id!r}; register it with PUT "
-                               f"/scenes/{scene_id}")
-        given = [f for f in ("segmenter", "depth", "method", "config") if parts.text(f)]
+            raise UnknownScene(f"unknown scene {scene_id[:64]!r}; register it with PUT "
+                               f"/scenes/{{id}}")
+        given = [f for f in ("segmenter", "depth", "method", "config", "depth_model",
+                             "segmentation_model") if parts.text(f)]
         if given:
             raise ServiceInputError(f"fields {given} are set when the scene is registered "
                                     f"(PUT /scenes/{scene_id}), not per request")
         cal, seg, dep, meth = state.calibration, state.segmenter, state.depth, state.method
+        depth_model = state.depth_model
         prefixes: tuple[str, ...] = ("mask_", "depth_")
     elif cal_text is not None:
-        cal = parse_calibration(cal_text)
+        state = None
+        cal = parse_calibration(cal_text, limits)
         seg = (parse_choice(parts.text("segmenter"), "segmenter", SEGMENTERS)
-               or runtime.settings.segmenter_default)
-        dep = runtime.resolve_depth(parse_choice(parts.text("depth"), "depth", DEPTHS))
+               or limits.segmenter_default)
+        depth_model = parse_model_name(parts.text("depth_model"), "depth_model")
+        dep = runtime.resolve_depth(parse_choice(parts.text("depth"), "depth", DEPTHS),
+                                    depth_model)
         meth = (parse_choice(parts.text("method"), "method", METHODS)
-                or runtime.settings.method_default)
-        if parts.text("config"):
-            raise ServiceInputError("field 'config' needs a registered scene "
-                                    "(PUT /scenes/{id})")
+                or limits.method_default)
+        for f in ("config", "segmentation_model"):
+            if parts.text(f):
+                raise ServiceInputError(f"field {f!r} needs a registered scene "
+                                        "(PUT /scenes/{id})")
+        if seg == "onnx":
+            raise ServiceInputError("segmenter 'onnx' needs a registered scene naming its "
+                                    "'segmentation_model' (PUT /scenes/{id})")
         prefixes = ("mask_", "depth_", "background_")
     else:
         raise ServiceInputError("missing a 'scene' field (registered scene id) or a "
                                 "'calibration' part")
     groups = split_parts(parts, cal.names, allowed_prefixes=prefixes)
-    if scene_id:
-        prepared = runtime.detector_for(state)
-        views = decode_views(groups, cal, need_masks=seg == "given",
-                             need_depths=dep == "oracle", factors=prepared.factors)
+    check_parts(groups, cal, limits, need_masks=seg == "given", need_depths=dep == "oracle")
+    return DetectRequest(state, cal, seg, dep, meth, depth_model, groups)
+
+
+def run_detect(runtime: Runtime, req: DetectRequest) -> FrameSetResult:
+    """Decode the views of a validated request and run the scene's (or an ad-hoc) detector."""
+    limits, cal = runtime.settings, req.calibration
+    groups = dict(req.groups)
+    if req.scene is not None:
+        prepared = runtime.detector_for(req.scene)
     else:
-        bg_parts = groups.get("background_", {})
-        missing = [f"background_{c}" for c in cal.names if c not in bg_parts]
-        if bg_parts and missing:
-            raise ServiceInputError(f"background frames must come for every camera or "
-                                    f"none; missing {missing}")
-        backgrounds = decode_images(bg_parts, cal, "background_") if bg_parts else None
-        prepared = runtime.adhoc_detector(cal, segmenter=seg, depth=dep, method=meth,
-                                          backgrounds=backgrounds)
-        views = decode_views({k: v for k, v in groups.items() if k != "background_"}, cal,
-                             need_masks=seg == "given", need_depths=dep == "oracle",
-                             factors=prepared.factors)
+        bg_parts = groups.pop("background_", {})
+        backgrounds = decode_images(bg_parts, cal, limits, "background_") if bg_parts else None
+        prepared = runtime.adhoc_detector(cal, segmenter=req.segmenter, depth=req.depth,
+                                          method=req.method, backgrounds=backgrounds,
+                                          depth_model=req.depth_model)
+    views = decode_views(groups, cal, limits, factors=prepared.factors)
     out = run_detector(prepared.detector, views.images, views.masks, views.depths,
                        prepared.lock)
     timings = {"decode": round(views.decode_ms, 3)}
     for k, v in out.timings_ms.items():
         timings["detector_total" if k == "total" else k] = round(v, 3)
     return FrameSetResult(
-        detections=out.detections, timings_ms=timings, scene=scene_id or None,
-        model=runtime.model.name if (dep == "onnx" and runtime.model) else None,
-        segmenter=seg, depth=dep, method=meth, cameras=cal.names)
+        detections=out.detections, timings_ms=timings,
+        scene=req.scene.scene_id if req.scene else None, model=prepared.model,
+        segmenter=req.segmenter, depth=req.depth, method=req.method, cameras=cal.names)
+
+
+def detect_parts(runtime: Runtime, parts: Parts) -> FrameSetResult:
+    """The whole of ``POST /detect`` but the transport: :func:`parse_detect` then
+    :func:`run_detect`. The route runs it in a worker thread, and
+    :class:`service.replay.LocalBackend` calls it in process, so both give the same answer
+    for the same files."""
+    return run_detect(runtime, parse_detect(runtime, parts))

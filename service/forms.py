@@ -15,43 +15,52 @@ parts, the cameras and the expected versus received sizes; routes answer it with
 
 from __future__ import annotations
 
-import json
-import struct
 import time
 from collections.abc import Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 
 from dchm.calibration import Calibration, CalibrationError
-from dchm.imageio import DEPTH_PNG_SCALE
+from dchm.imageio import (
+    DEPTH_PNG_SCALE,
+    ImageDecodeError,
+    decode_image,
+    decode_label_png,
+    image_info,
+)
+from dchm.models import valid_model_name
 
-from .runtime import ServiceInputError
+from .choices import DEPTHS, METHODS, SEGMENTERS
+from .core.config import Settings
+from .errors import ServiceInputError
+from .validation import check_calibration, check_calibration_dict, check_config, parse_json
 
 __all__ = [
     "RESERVED_FIELDS",
     "PREFIXES",
+    "SEGMENTERS",
+    "DEPTHS",
+    "METHODS",
     "Parts",
     "parse_calibration",
     "check_camera_names",
+    "check_parts",
+    "check_background_parts",
     "split_parts",
     "decode_views",
+    "decode_images",
     "DecodedViews",
     "parse_choice",
     "parse_config",
-    "image_header_size",
-    "decode_rgb",
+    "parse_model_name",
 ]
 
-RESERVED_FIELDS = ("scene", "calibration", "segmenter", "depth", "method", "config")
+RESERVED_FIELDS = ("scene", "calibration", "segmenter", "depth", "method", "config",
+                   "depth_model", "segmentation_model")
 PREFIXES = ("background_", "mask_", "depth_")
-
-SEGMENTERS = ("background", "given", "onnx")
-DEPTHS = ("onnx", "cardboard", "oracle")
-METHODS = ("dchm", "footpoint")
 
 
 @dataclass
@@ -73,16 +82,24 @@ class Parts:
         return None
 
 
-def parse_calibration(text: str | bytes | Mapping[str, Any]) -> Calibration:
-    """Calibration JSON (DESIGN.md schema) -> :class:`Calibration`; 422 message on failure."""
+def parse_calibration(text: str | bytes | Mapping[str, Any], limits: Settings) -> Calibration:
+    """Calibration JSON (DESIGN.md schema) -> :class:`Calibration`; 422 message on failure.
+
+    The raw JSON is checked first (nesting, number sizes, camera count, image sizes, types),
+    so nothing large is built from a bad calibration; then values no real camera has.
+    """
+    d = text if isinstance(text, Mapping) else parse_json(
+        text, "bad calibration", max_depth=limits.max_json_depth)
+    check_calibration_dict(d, max_cameras=limits.max_cameras,
+                           max_image_pixels=limits.max_image_pixels)
     try:
-        if isinstance(text, Mapping):
-            cal = Calibration.from_dict(text)
-        else:
-            cal = Calibration.from_json(text)
+        cal = Calibration.from_dict(d)
     except CalibrationError as exc:
         raise ServiceInputError(f"bad calibration: {exc}") from None
+    except (TypeError, ValueError, OverflowError, KeyError, AttributeError, IndexError) as exc:
+        raise ServiceInputError(f"bad calibration: {type(exc).__name__}: {exc}") from None
     check_camera_names(cal.names)
+    check_calibration(cal)
     return cal
 
 
@@ -95,24 +112,33 @@ def check_camera_names(names: Iterable[str]) -> None:
             f"{list(RESERVED_FIELDS)} or prefixes {list(PREFIXES)}")
 
 
-def parse_choice(value: str | None, name: str, options: tuple[str, ...]) -> str | None:
+def parse_choice(value: object, name: str, options: tuple[str, ...]) -> str | None:
     if value is None or value == "":
         return None
-    if value not in options:
-        raise ServiceInputError(f"field {name!r}: expected one of {list(options)}, got {value!r}")
+    if not isinstance(value, str) or value not in options:
+        raise ServiceInputError(f"field {name!r}: expected one of {list(options)}, got "
+                                f"{str(value)[:80]!r}")
     return value
 
 
-def parse_config(text: str | None) -> dict[str, Any]:
-    if text is None or text.strip() == "":
+def parse_model_name(value: object, name: str) -> str | None:
+    """A model *name* (``depth_model`` / ``segmentation_model``), never a path."""
+    if value is None or value == "":
+        return None
+    if not valid_model_name(value):
+        raise ServiceInputError(f"field {name!r}: {str(value)[:80]!r} is not a model name "
+                                "(1 to 64 of A-Z a-z 0-9 _ -); models are chosen by name "
+                                "from the service's model folder, never by path")
+    return str(value)
+
+
+def parse_config(text: str | Mapping[str, Any] | None, limits: Settings) -> dict[str, Any]:
+    """DetectorConfig overrides (JSON text or an object) checked by :func:`check_config`."""
+    if text is None or (isinstance(text, str) and text.strip() == ""):
         return {}
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ServiceInputError(f"field 'config': not valid JSON ({exc})") from None
-    if not isinstance(d, dict):
-        raise ServiceInputError(f"field 'config': expected a JSON object, got {type(d).__name__}")
-    return d
+    d = text if not isinstance(text, str) else parse_json(
+        text, "field 'config'", max_depth=limits.max_json_depth)
+    return check_config(d, max_bg_history=limits.max_bg_history)
 
 
 def split_parts(parts: Parts, cameras: list[str], *, allowed_prefixes: tuple[str, ...],
@@ -120,8 +146,8 @@ def split_parts(parts: Parts, cameras: list[str], *, allowed_prefixes: tuple[str
     """Group file parts by kind and check names against the calibration's cameras.
 
     Returns ``{"images": {cam: bytes}, "background_": {...}, "mask_": {...}, ...}``.
-    Raises :class:`ServiceInputError` for missing camera parts, unknown (extra) parts and
-    camera images sent as plain text fields.
+    Raises :class:`ServiceInputError` for unknown (extra) parts and camera images sent as
+    plain text fields.
     """
     groups: dict[str, dict[str, bytes]] = {"images": {}, **{p: {} for p in allowed_prefixes}}
     extra: list[str] = []
@@ -145,29 +171,85 @@ def split_parts(parts: Parts, cameras: list[str], *, allowed_prefixes: tuple[str
     extra += [n for n in parts.fields if n not in RESERVED_FIELDS]
     if extra:
         raise ServiceInputError(
-            f"extra parts {sorted(extra)} match no camera of the calibration; cameras are "
+            f"extra parts {sorted(extra)[:20]} match no camera of the calibration; cameras are "
             f"{cameras}" + (f", optional per-camera prefixes {list(allowed_prefixes)}"
                             if allowed_prefixes else ""))
     return groups
 
 
-def _check_size(name: str, shape: tuple[int, ...], cal: Calibration, cam: str) -> None:
+def _check_header(data: bytes, name: str, cal: Calibration, cam: str, limits: Settings,
+                  *, labels: bool) -> None:
     c = cal.camera(cam)
-    if shape[:2] != (c.height, c.width):
-        raise ServiceInputError(
-            f"part {name!r}: image is {shape[1]}x{shape[0]} (W x H) but camera {cam!r} is "
-            f"calibrated for {c.width}x{c.height}")
-
-
-def _decode_unchanged(data: bytes, name: str) -> np.ndarray:
+    info = image_info(data) if data else None
     if not data:
         raise ServiceInputError(f"part {name!r}: empty")
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ServiceInputError(f"part {name!r}: cannot decode image ({len(data)} bytes)")
-    if img.ndim == 3:
-        img = img[..., 0]
-    return img
+    if info is None:
+        raise ServiceInputError(f"part {name!r}: not a PNG or JPEG image ({len(data)} bytes)")
+    if labels and (info.format != "png" or info.channels != 1 or info.bit_depth not in (8, 16)):
+        raise ServiceInputError(f"part {name!r}: expected a one-channel 8- or 16-bit PNG, got "
+                                f"{info.format} with {info.channels} channel(s) of "
+                                f"{info.bit_depth} bits")
+    if info.width * info.height > limits.max_image_pixels:
+        raise ServiceInputError(
+            f"part {name!r}: header says {info.width}x{info.height} pixels, more than the "
+            f"limit of {limits.max_image_pixels} (setting max_image_pixels)")
+    if (info.width, info.height) != (c.width, c.height):
+        raise ServiceInputError(
+            f"part {name!r}: image is {info.width}x{info.height} (W x H) but camera {cam!r} "
+            f"is calibrated for {c.width}x{c.height}")
+
+
+def check_parts(groups: Mapping[str, Mapping[str, bytes]], cal: Calibration, limits: Settings,
+                *, need_masks: bool, need_depths: bool) -> None:
+    """Everything that can be checked without decoding (DESIGN.md step 1): every camera
+    has its image, the masks / depths the choices need are there, backgrounds come for all
+    cameras or none, and every part's header has the calibrated size and an allowed format.
+    """
+    images = groups.get("images", {})
+    missing = [c for c in cal.names if c not in images]
+    if missing:
+        raise ServiceInputError(
+            f"missing camera parts {missing}; the calibration has cameras {cal.names}")
+    mask_parts, depth_parts = groups.get("mask_", {}), groups.get("depth_", {})
+    if need_masks:
+        miss = [f"mask_{c}" for c in cal.names if c not in mask_parts]
+        if miss:
+            raise ServiceInputError(f"segmenter 'given' needs a mask part per camera; missing "
+                                    f"{miss}")
+    if need_depths:
+        miss = [f"depth_{c}" for c in cal.names if c not in depth_parts]
+        if miss:
+            raise ServiceInputError(f"depth 'oracle' needs a depth part per camera; missing "
+                                    f"{miss}")
+    check_background_parts(groups.get("background_", {}), cal, limits)
+    for cam, data in images.items():
+        _check_header(data, cam, cal, cam, limits, labels=False)
+    for prefix, group in (("mask_", mask_parts), ("depth_", depth_parts)):
+        for cam, data in group.items():
+            _check_header(data, prefix + cam, cal, cam, limits, labels=True)
+
+
+def check_background_parts(bgs: Mapping[str, bytes], cal: Calibration, limits: Settings
+                           ) -> None:
+    """Background frames come for every camera or none, each with the calibrated size."""
+    if not bgs:
+        return
+    miss = [f"background_{c}" for c in cal.names if c not in bgs]
+    if miss:
+        raise ServiceInputError(f"background frames must come for every camera or none; "
+                                f"missing {miss}")
+    for cam, data in bgs.items():
+        _check_header(data, f"background_{cam}", cal, cam, limits, labels=False)
+
+
+def _decode_labels(data: bytes, name: str, cal: Calibration, cam: str,
+                   limits: Settings) -> np.ndarray:
+    c = cal.camera(cam)
+    try:
+        return decode_label_png(data, name, size=(c.width, c.height),
+                                max_pixels=limits.max_image_pixels)
+    except ImageDecodeError as exc:
+        raise ServiceInputError(f"part {exc}") from None
 
 
 @dataclass
@@ -186,69 +268,6 @@ class DecodedViews:
     decode_ms: float
 
 
-def image_header_size(data: bytes) -> tuple[int, int] | None:
-    """``(width, height)`` from a PNG or JPEG header without decoding; ``None`` otherwise."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
-        w, h = struct.unpack(">II", data[16:24])
-        return int(w), int(h)
-    if data[:2] != b"\xff\xd8":
-        return None
-    i, n = 2, len(data)
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        seg_len = struct.unpack(">H", data[i + 2:i + 4])[0]
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            if i + 9 > n:
-                return None
-            h, w = struct.unpack(">HH", data[i + 5:i + 9])
-            return int(w), int(h)
-        i += 2 + seg_len
-    return None
-
-
-_REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                  8: cv2.IMREAD_REDUCED_COLOR_8}
-
-
-def decode_rgb(data: bytes, name: str, width: int, height: int, factor: int = 1
-               ) -> np.ndarray:
-    """Decode an image part, check it is ``width x height``, return it at ``1 / factor``.
-
-    The size check reads the PNG / JPEG header, so a JPEG can be decoded straight at the
-    reduced scale (``IMREAD_REDUCED_COLOR_<f>``, DCT scaling: several times cheaper).
-
-    Returns (height / factor, width / factor, 3) uint8 RGB; raises
-    :class:`ServiceInputError` naming the part, the expected and the received size.
-    """
-    if not data:
-        raise ServiceInputError(f"part {name!r}: empty image data")
-    size = image_header_size(data)
-    if size is not None and size != (width, height):
-        raise ServiceInputError(
-            f"part {name!r}: image is {size[0]}x{size[1]} (W x H) but the camera is "
-            f"calibrated for {width}x{height}")
-    flag = _REDUCED_FLAGS.get(factor, cv2.IMREAD_COLOR) if size is not None else cv2.IMREAD_COLOR
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag)
-    if img is None:
-        raise ServiceInputError(f"part {name!r}: cannot decode image ({len(data)} bytes)")
-    if size is None and img.shape[:2] != (height, width):
-        raise ServiceInputError(
-            f"part {name!r}: image is {img.shape[1]}x{img.shape[0]} (W x H) but the camera is "
-            f"calibrated for {width}x{height}")
-    want = (height // factor, width // factor)
-    if img.shape[:2] != want:
-        img = cv2.resize(img, (want[1], want[0]), interpolation=cv2.INTER_AREA)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 _POOL: ThreadPoolExecutor | None = None
 
 
@@ -260,17 +279,22 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL
 
 
-def decode_images(files: Mapping[str, bytes], cal: Calibration, prefix: str = "",
-                  factors: Mapping[str, int] | None = None, parallel: bool = False
-                  ) -> dict[str, np.ndarray]:
-    """Decode RGB parts, each checked against its camera's calibrated size.
+def decode_images(files: Mapping[str, bytes], cal: Calibration, limits: Settings,
+                  prefix: str = "", factors: Mapping[str, int] | None = None,
+                  parallel: bool = False) -> dict[str, np.ndarray]:
+    """Decode RGB parts strictly (:func:`dchm.imageio.decode_image`), each checked against
+    its camera's calibrated size from the header before decoding.
 
     ``factors``: camera -> decode at ``1 / factor`` of the calibrated size (default 1).
     """
     def one(cam: str) -> np.ndarray:
         c = cal.camera(cam)
         f = int((factors or {}).get(cam, 1))
-        return decode_rgb(files[cam], prefix + cam, c.width, c.height, f)
+        try:
+            return decode_image(files[cam], f"part {prefix + cam!r}", size=(c.width, c.height),
+                                max_pixels=limits.max_image_pixels, factor=f, strict=True)
+        except ImageDecodeError as exc:
+            raise ServiceInputError(str(exc)) from None
 
     names = list(files)
     if parallel and len(names) > 1:
@@ -278,50 +302,36 @@ def decode_images(files: Mapping[str, bytes], cal: Calibration, prefix: str = ""
     return {cam: one(cam) for cam in names}
 
 
-def decode_views(groups: Mapping[str, Mapping[str, bytes]], cal: Calibration, *,
-                 need_masks: bool, need_depths: bool,
-                 factors: Mapping[str, int] | None = None) -> DecodedViews:
-    """Decode and validate a frame set (DESIGN.md step 1): count, names, sizes.
+def decode_views(groups: Mapping[str, Mapping[str, bytes]], cal: Calibration,
+                 limits: Settings, *, factors: Mapping[str, int] | None = None
+                 ) -> DecodedViews:
+    """Decode a frame set that :func:`check_parts` accepted.
 
     ``factors``: camera -> the RGB views are returned at ``1 / factor`` of the calibrated
     size (see :func:`service.runtime.decode_factors`); masks and depth maps stay full size.
-
-    Raises :class:`ServiceInputError` for missing cameras, undecodable parts, sizes that do
-    not match the calibration, and masks / depths the chosen segmenter / depth needs but
-    that are missing.
+    A mask with more than ``max_mask_labels`` distinct labels is refused.
     """
     t0 = time.perf_counter()
     images = groups.get("images", {})
-    missing = [c for c in cal.names if c not in images]
-    if missing:
-        raise ServiceInputError(
-            f"missing camera parts {missing}; the calibration has cameras {cal.names}")
-    imgs = decode_images({c: images[c] for c in cal.names}, cal, factors=factors,
+    imgs = decode_images({c: images[c] for c in cal.names}, cal, limits, factors=factors,
                          parallel=True)
     masks = depths = None
     mask_parts, depth_parts = groups.get("mask_", {}), groups.get("depth_", {})
-    if need_masks:
-        miss = [f"mask_{c}" for c in cal.names if c not in mask_parts]
-        if miss:
-            raise ServiceInputError(f"segmenter 'given' needs a mask part per camera; missing "
-                                    f"{miss}")
-    if need_depths:
-        miss = [f"depth_{c}" for c in cal.names if c not in depth_parts]
-        if miss:
-            raise ServiceInputError(f"depth 'oracle' needs a depth part per camera; missing "
-                                    f"{miss}")
     if mask_parts:
         masks = {}
         for cam, data in mask_parts.items():
-            m = _decode_unchanged(data, f"mask_{cam}")
-            _check_size(f"mask_{cam}", m.shape, cal, cam)
+            m = _decode_labels(data, f"mask_{cam}", cal, cam, limits)
+            n = int(np.count_nonzero(np.bincount(m.ravel())[1:]))
+            if n > limits.max_mask_labels:
+                raise ServiceInputError(
+                    f"part 'mask_{cam}': {n} distinct labels, more than the limit of "
+                    f"{limits.max_mask_labels} (setting max_mask_labels)")
             masks[cam] = m.astype(np.int32)
     if depth_parts:
         depths = {}
         for cam, data in depth_parts.items():
-            d = _decode_unchanged(data, f"depth_{cam}")
-            _check_size(f"depth_{cam}", d.shape, cal, cam)
+            d = _decode_labels(data, f"depth_{cam}", cal, cam, limits)
             depths[cam] = d.astype(np.float32) / np.float32(DEPTH_PNG_SCALE)
     bgs = groups.get("background_", {})
-    backgrounds = decode_images(bgs, cal, "background_") if bgs else None
+    backgrounds = decode_images(bgs, cal, limits, "background_") if bgs else None
     return DecodedViews(imgs, masks, depths, backgrounds, (time.perf_counter() - t0) * 1000.0)

@@ -1,25 +1,53 @@
 """The FastAPI application: ``create_app(settings=None)`` and a module-level ``app``.
 
 Models load once, in the lifespan (:meth:`service.runtime.Runtime.start`), and reach the
-routes through :data:`service.api.deps.RuntimeDep`.
+routes through :data:`service.api.deps.RuntimeDep`. Every typed error the service raises
+is answered here with one status and a ``{"detail": "..."}`` string body; nothing
+unhandled reaches a client. ``/docs`` is Swagger UI served from the ``swagger-ui-bundle``
+package (no CDN; a plain page linking ``/openapi.json`` when that package is missing).
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 
 import dchm
 
 from .api.routes import detect, health, scenes
 from .core.config import Settings
+from .errors import CapacityFull, ServiceInputError, UnknownScene
+from .metrics import Metrics
 from .middleware import RequestLimitsMiddleware
-from .runtime import Runtime, ServiceInputError
+from .runtime import Runtime
 
 __all__ = ["create_app", "app"]
+
+log = logging.getLogger(__name__)
+
+
+def _validation_message(exc: RequestValidationError) -> str:
+    out = []
+    for err in exc.errors()[:5]:
+        loc = ".".join(str(p) for p in err.get("loc", ()) if p not in ("body",))
+        out.append(f"{loc}: {err.get('msg', 'invalid')}")
+    return "; ".join(out) or "invalid request"
+
+
+def _swagger_assets() -> Path | None:
+    try:
+        from swagger_ui_bundle import swagger_ui_path
+    except ImportError:
+        return None
+    return Path(swagger_ui_path)
 
 
 def create_app(settings: Settings | None = None, runtime: Runtime | None = None) -> FastAPI:
@@ -36,20 +64,62 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
         title="DCHM multi-camera pedestrian detection",
         version=dchm.__version__,
         description="Label-free multi-view detection (after DCHM, ICCV 2025): register a "
-        "calibrated site, post synchronized frame sets, get people on the ground plane.",
-        lifespan=lifespan,
+        "calibrated site, post synchronized frame sets, get people on the ground plane. "
+        "With a bearer token set (DCHM_AUTH_TOKEN), every route but /health needs "
+        "`Authorization: Bearer <token>`.",
+        lifespan=lifespan, docs_url=None, redoc_url=None,
     )
     app.state.runtime = None
+    app.state.metrics = Metrics(lambda: getattr(app.state, "runtime", None))
+
+    def _answer(request: Request, status: int, detail: str, reason: str) -> JSONResponse:
+        app.state.metrics.refuse(reason)
+        return JSONResponse(status_code=status, content={"detail": detail})
 
     @app.exception_handler(ServiceInputError)
     async def _input_error(request: Request, exc: ServiceInputError) -> JSONResponse:
-        return JSONResponse(status_code=422, content={"detail": str(exc)})
+        return _answer(request, 422, str(exc), "invalid")
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return _answer(request, 422, _validation_message(exc), "invalid")
+
+    @app.exception_handler(UnknownScene)
+    async def _unknown_scene(request: Request, exc: UnknownScene) -> JSONResponse:
+        return _answer(request, 404, str(exc.args[0] if exc.args else exc), "unknown_scene")
+
+    @app.exception_handler(CapacityFull)
+    async def _full(request: Request, exc: CapacityFull) -> JSONResponse:
+        return _answer(request, 409, str(exc), "capacity")
+
+    @app.exception_handler(RecursionError)
+    async def _recursion(request: Request, exc: RecursionError) -> JSONResponse:
+        return _answer(request, 422, "input nested too deeply", "invalid")
 
     app.add_middleware(RequestLimitsMiddleware,
-                       get_runtime=lambda: getattr(app.state, "runtime", None))
+                       get_runtime=lambda: getattr(app.state, "runtime", None),
+                       metrics=app.state.metrics)
     app.include_router(health.router)
     app.include_router(scenes.router)
     app.include_router(detect.router)
+
+    assets = _swagger_assets()
+    if assets is not None:
+        app.mount("/docs/static", StaticFiles(directory=assets), name="swagger-static")
+
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        if assets is None:
+            return HTMLResponse(
+                "<!doctype html><title>DCHM API</title><h1>DCHM API</h1><p>The OpenAPI "
+                'document: <a href="/openapi.json">/openapi.json</a> (install '
+                "swagger-ui-bundle for Swagger UI).</p>")
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json", title="DCHM API",
+            swagger_js_url="/docs/static/swagger-ui-bundle.js",
+            swagger_css_url="/docs/static/swagger-ui.css",
+            swagger_favicon_url="/docs/static/favicon-32x32.png")
+
     return app
 
 

@@ -1,22 +1,29 @@
-"""Request limits as one pure ASGI middleware, applied before a body is read.
+"""The request edge as one pure ASGI middleware, in this order:
 
-* Size: a ``Content-Length`` above ``Settings.max_request_bytes`` is answered 413 at once;
-  a body without one (chunked) is counted while it streams and cut off with 413 when it
-  passes the limit.
-* Admission (``POST /detect`` only): when ``workers + max_queue`` detections are already in
-  flight the request is answered 503 with ``Retry-After`` before its body is read, so the
-  backlog stays bounded.
+1. **Authentication**: with ``Settings.auth_token`` set, every route but ``/health`` needs
+   ``Authorization: Bearer <token>`` (401 otherwise).
+2. **Size**: a ``Content-Length`` above ``max_request_bytes`` is answered 413 at once.
+3. **Body**: a request with a body (POST, PUT, PATCH) is read *whole*, counted (413 past
+   the limit) and within ``body_timeout_s`` (408 otherwise), *before* a detection slot is
+   taken, so slow or stalled senders hold no slot.
+4. **Admission** (``POST /detect`` and ``PUT /scenes/{id}``): when ``workers + max_queue``
+   requests are already admitted the answer is 503 with ``Retry-After``.
+5. **Access log and metrics**: one log line per request (client, method, path, status,
+   bytes, milliseconds; never the body or the query) and the request counters.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
+import logging
+import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
-from fastapi import HTTPException
+import anyio
 
-__all__ = ["RequestLimitsMiddleware", "RequestTooLarge"]
+__all__ = ["RequestLimitsMiddleware"]
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -24,94 +31,184 @@ Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
+access_log = logging.getLogger("dchm.access")
 
-class RequestTooLarge(HTTPException):
-    """The body passed the size limit while streaming (answered 413)."""
-
-    def __init__(self, limit: int) -> None:
-        super().__init__(413, f"request body larger than the limit of {limit} bytes")
+#: Routes that need no token (liveness probes).
+OPEN_PATHS = ("/health",)
 
 
-async def _send_json(send: Send, status: int, detail: str,
-                     headers: list[tuple[bytes, bytes]] | None = None) -> None:
-    body = json.dumps({"detail": detail}).encode()
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/json"),
-                            (b"content-length", str(len(body)).encode()), *(headers or [])]})
-    await send({"type": "http.response.body", "body": body})
+def _admitted(method: str, path: str) -> bool:
+    return (method == "POST" and path == "/detect") or (
+        method == "PUT" and path.startswith("/scenes/"))
+
+
+class _Disconnected(Exception):
+    pass
 
 
 class RequestLimitsMiddleware:
-    """413 for oversized bodies, 503 + Retry-After when detection admission is full.
+    """Authentication, size, body time-out, admission, access log and metrics.
 
     ``get_runtime`` returns the app's :class:`~service.runtime.Runtime` (set in the
-    lifespan), whose settings and admission counter this middleware reads.
+    lifespan); ``metrics`` is the app's :class:`~service.metrics.Metrics` (or ``None``).
     """
 
     def __init__(self, app: ASGIApp, get_runtime: Callable[[], Any],
-                 admission_paths: tuple[str, ...] = ("/detect",)) -> None:
+                 metrics: Any | None = None) -> None:
         self.app = app
         self.get_runtime = get_runtime
-        self.admission_paths = admission_paths
+        self.metrics = metrics
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        t0 = time.perf_counter()
+        state = {"status": 0, "bytes": 0}
+
+        async def tracking_send(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                state["status"] = int(message["status"])
+            elif message["type"] == "http.response.body":
+                state["bytes"] += len(message.get("body", b""))
+            await send(message)
+
+        try:
+            await self._handle(scope, receive, tracking_send)
+        finally:
+            self._record(scope, state["status"] or 500, state["bytes"],
+                         time.perf_counter() - t0)
+
+    def _record(self, scope: Scope, status: int, nbytes: int, seconds: float) -> None:
+        method, path = scope.get("method", "?"), scope.get("path", "?")
+        runtime = self.get_runtime()
+        if self.metrics is not None:
+            self.metrics.observe_request(path, method, status, seconds)
+        if runtime is None or runtime.settings.access_log:
+            client = scope.get("client") or ("-", 0)
+            access_log.info('%s "%s %s" %d %dB %.1fms', client[0], method, path[:200], status,
+                            nbytes, seconds * 1000.0)
+
+    def _refuse(self, reason: str) -> None:
+        if self.metrics is not None:
+            self.metrics.refuse(reason)
+
+    async def _json(self, send: Send, status: int, detail: str, reason: str,
+                    headers: list[tuple[bytes, bytes]] | None = None) -> None:
+        self._refuse(reason)
+        body = json.dumps({"detail": detail}).encode()
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode()),
+                                *(headers or [])]})
+        await send({"type": "http.response.body", "body": body})
+
+    async def _handle(self, scope: Scope, receive: Receive, send: Send) -> None:
         runtime = self.get_runtime()
         if runtime is None:  # lifespan not run (should not happen under uvicorn)
             await self.app(scope, receive, send)
             return
-        limit = runtime.settings.max_request_bytes
+        settings = runtime.settings
+        method, path = scope.get("method", ""), scope.get("path", "")
         headers = dict(scope.get("headers") or [])
+
+        token = settings.auth_token
+        if token is not None and path not in OPEN_PATHS:
+            given = headers.get(b"authorization", b"")
+            want = b"Bearer " + token.get_secret_value().encode()
+            if not hmac.compare_digest(given, want):
+                await self._json(send, 401, "missing or wrong bearer token (Authorization: "
+                                 "Bearer <token>)", "unauthorized",
+                                 [(b"www-authenticate", b"Bearer")])
+                return
+
+        limit = settings.max_request_bytes
         length = headers.get(b"content-length")
         if length is not None:
             try:
                 n = int(length)
+                if n < 0:
+                    raise ValueError
             except ValueError:
-                await _send_json(send, 400, f"bad Content-Length header {length!r}")
+                await self._json(send, 400, f"bad Content-Length header {length[:40]!r}",
+                                 "bad_request")
                 return
             if n > limit:
-                await _send_json(send, 413, f"request body of {n} bytes is larger than the "
-                                            f"limit of {limit} bytes")
+                await self._json(send, 413, f"request body of {n} bytes is larger than the "
+                                 f"limit of {limit} bytes", "too_large")
                 return
+
+        replay = receive
+        if method in ("POST", "PUT", "PATCH"):
+            admission = runtime.admission
+            admission.reading_enter()
+            try:
+                with anyio.fail_after(settings.body_timeout_s):
+                    body = await self._read_body(receive, limit)
+            except TimeoutError:
+                await self._json(send, 408, f"request body not received within "
+                                 f"{settings.body_timeout_s:g} s (setting body_timeout_s)",
+                                 "body_timeout", [(b"connection", b"close")])
+                return
+            except _TooLarge:
+                await self._json(send, 413, f"request body larger than the limit of {limit} "
+                                 "bytes", "too_large")
+                return
+            except _Disconnected:
+                return
+            finally:
+                admission.reading_leave()
+            replay = _replaying(body, receive)
+
         admitted = False
-        if scope.get("method") == "POST" and scope.get("path") in self.admission_paths:
+        if _admitted(method, path):
             if not runtime.admission.try_enter():
                 snap = runtime.admission.snapshot()
-                retry = str(runtime.settings.retry_after_s)
-                await _send_json(
+                retry = str(settings.retry_after_s)
+                await self._json(
                     send, 503,
-                    f"busy: {snap['in_flight']} detections in flight (workers "
+                    f"busy: {snap['in_flight']} requests in flight (workers "
                     f"{snap['workers']} + queue {snap['max_queue']}); retry after {retry} s",
-                    [(b"retry-after", retry.encode())])
+                    "busy", [(b"retry-after", retry.encode())])
                 return
             admitted = True
-
-        received = 0
-        started = False
-
-        async def counted_receive() -> Message:
-            nonlocal received
-            message = await receive()
-            if message["type"] == "http.request":
-                received += len(message.get("body", b""))
-                if received > limit:
-                    raise RequestTooLarge(limit)
-            return message
-
-        async def tracking_send(message: Message) -> None:
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
-
         try:
-            await self.app(scope, counted_receive, tracking_send)
-        except RequestTooLarge as exc:
-            if started:
-                raise
-            await _send_json(send, 413, str(exc.detail))
+            await self.app(scope, replay, send)
         finally:
             if admitted:
                 runtime.admission.leave()
+
+    @staticmethod
+    async def _read_body(receive: Receive, limit: int) -> bytes:
+        chunks: list[bytes] = []
+        received = 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                raise _Disconnected
+            chunk = message.get("body", b"")
+            received += len(chunk)
+            if received > limit:
+                raise _TooLarge
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                return b"".join(chunks)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def _replaying(body: bytes, receive: Receive) -> Receive:
+    """A ``receive`` that hands the already-read body over once, then waits for the
+    client's disconnect as the original would."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay

@@ -14,8 +14,9 @@ Backends:
 * :class:`LocalBackend` runs the service's own code (registration, decoding, detection) in
   this process on the same file parts, so its answers equal the service's.
 
-A frame that fails is retried once (after ``Retry-After`` for a 503) and, if it fails again,
-reported in :attr:`ReplayResult.failed`; it is never dropped silently.
+A frame that fails is retried ``options.retries`` times by :func:`replay` (the only retry
+loop; a 503 first waits its ``Retry-After``) and, if it still fails, reported in
+:attr:`ReplayResult.failed`; it is never dropped silently.
 """
 
 from __future__ import annotations
@@ -75,7 +76,10 @@ class ReplayOptions:
     config: DetectorConfig overrides (nested JSON).
     plots: folder for BEV plots (``None`` = no plots); plot_frames: how many single-frame
         plots (evenly spaced), besides one of all frames.
-    retries: extra tries per failed frame.
+    model_name: register the scene with this depth model of the service's model folder
+        (by name; ``None`` = the service's default model).
+    retries: extra tries per failed frame (503s included: the replay loop is the only
+        place that retries).
     max_frames: replay at most this many frames of the split (``None`` = all).
     """
 
@@ -89,6 +93,7 @@ class ReplayOptions:
     plots: Path | None = None
     plot_frames: int = 3
     retries: int = 1
+    model_name: str | None = None
     median_frames: int = 25
     max_frames: int | None = None
     progress: bool = True
@@ -208,6 +213,8 @@ class HttpBackend:
                 "config": json.dumps(options.config)}
         if options.depth:
             data["depth"] = options.depth
+        if options.model_name:
+            data["depth_model"] = options.model_name
         files: list[tuple[str, tuple[str, bytes, str]]] = [
             ("calibration", ("calibration.json", calibration.to_json().encode(),
                              "application/json"))]
@@ -222,12 +229,9 @@ class HttpBackend:
     def detect(self, scene_id: str, ds: Dataset, frame: int, options: ReplayOptions
                ) -> tuple[list[dict[str, Any]], dict[str, float]]:
         files = frame_files(ds, frame, options)
-        for attempt in range(2):
-            resp = self._call("POST", "/detect", data={"scene": scene_id}, files=files)
-            if resp.status_code == 503 and attempt == 0:
-                time.sleep(float(resp.headers.get("retry-after", "1") or 1))
-                continue
-            break
+        resp = self._call("POST", "/detect", data={"scene": scene_id}, files=files)
+        if resp.status_code == 503:  # busy: wait as told; replay's loop retries
+            time.sleep(min(30.0, float(resp.headers.get("retry-after", "1") or 1)))
         if resp.status_code != 200:
             raise RuntimeError(f"HTTP {resp.status_code}: {self._detail(resp)}")
         body = resp.json()
@@ -251,16 +255,17 @@ class LocalBackend:
 
     def register(self, scene_id: str, calibration: Calibration,
                  backgrounds: Mapping[str, np.ndarray] | None, options: ReplayOptions) -> None:
-        from .runtime import ServiceInputError
+        from .errors import ServiceInputError
         from .state import SceneState
 
         try:
-            depth = self.runtime.resolve_depth(options.depth)
+            depth = self.runtime.resolve_depth(options.depth, options.model_name)
             self.runtime.register(SceneState(
                 scene_id=scene_id, calibration=calibration,
                 backgrounds=dict(backgrounds) if backgrounds else None,
                 segmenter=options.segmenter, depth=depth,  # type: ignore[arg-type]
-                method=options.method, config=dict(options.config)))
+                method=options.method, config=dict(options.config),
+                depth_model=options.model_name))
         except ServiceInputError as exc:
             raise ReplayError(f"scene {scene_id!r} refused: {exc}") from None
 
@@ -273,7 +278,7 @@ class LocalBackend:
         parts = Parts(fields={"scene": scene_id},
                       files={name: data for name, (_, data, _) in frame_files(ds, frame, options)})
         res = detect_parts(self.runtime, parts)
-        dets = [{"x": x, "y": y, "confidence": c, "views": v} for x, y, c, v in res.detections]
+        dets = [d.to_dict() for d in res.detections]
         return dets, {**res.timings_ms, "total": (time.perf_counter() - t0) * 1000.0}
 
 

@@ -5,6 +5,8 @@
 * :class:`Admission`: a bounded in-flight counter (``workers + max_queue``; beyond it the
   request is refused with 503 before its body is read) plus a capacity limiter that runs at
   most ``workers`` detections at once in worker threads, so the event loop stays free.
+* :class:`ModelRegistry`: the model folder; each model loaded once (by name, never by
+  path), checked against its card, shared by every scene that names it.
 * :func:`build_detector`: the one place that knows how to turn a scene's choices into a
   :class:`dchm.pipeline.Detector` (the seam to the detector core).
 """
@@ -20,20 +22,28 @@ from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import anyio
 import anyio.to_thread
 import numpy as np
 
 from dchm.calibration import Calibration
+from dchm.models import ModelNameError, available_models, model_file
 
 from .core.config import Settings
+from .errors import CapacityFull, ServiceInputError, UnknownModel
 from .state import InMemorySceneStore, SceneState, SceneStore
+from .validation import scene_memory_bytes
+
+if TYPE_CHECKING:
+    from dchm.pipeline import Detection, Detector
 
 __all__ = [
     "Admission",
     "ModelInfo",
+    "ModelLoadError",
+    "ModelRegistry",
     "Runtime",
     "ServiceInputError",
     "DetectionOutput",
@@ -47,10 +57,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
-
-
-class ServiceInputError(ValueError):
-    """A request the service cannot serve as asked (answered with 422 and this message)."""
 
 
 # -- admission control ---------------------------------------------------------------------
@@ -74,6 +80,7 @@ class Admission:
         self._running = 0
         self._refused = 0
         self._served = 0
+        self._reading = 0
         self._limiter: anyio.CapacityLimiter | None = None
 
     @property
@@ -93,6 +100,21 @@ class Admission:
             if self._in_flight <= 0:
                 raise RuntimeError("admission: leave() without try_enter()")
             self._in_flight -= 1
+
+    def reading_enter(self) -> None:
+        """A request body is being read (before admission; no slot held)."""
+        with self._lock:
+            self._reading += 1
+
+    def reading_leave(self) -> None:
+        with self._lock:
+            self._reading -= 1
+
+    @property
+    def ready(self) -> bool:
+        """Whether a request would be admitted now."""
+        with self._lock:
+            return self._in_flight < self.capacity
 
     async def run(self, fn: Callable[..., T], *args: Any) -> tuple[T, float]:
         """Run ``fn(*args)`` in a worker thread once one of ``workers`` is free.
@@ -128,6 +150,7 @@ class Admission:
                 "waiting": max(0, self._in_flight - self._running),
                 "served": self._served,
                 "refused": self._refused,
+                "reading": self._reading,
             }
 
 
@@ -147,32 +170,121 @@ class ModelInfo:
         return {k: self.card[k] for k in keys if k in self.card}
 
 
-def load_model(path: Path) -> ModelInfo:
-    """Load the ONNX depth model at ``path`` (its card ``<stem>.json`` beside it), once.
+class ModelLoadError(ValueError):
+    """A model file that cannot serve: unreadable, not ONNX, or not matching its card."""
 
-    Raises ``FileNotFoundError`` / ``ValueError`` (:class:`dchm.depth.DepthError`) with a
-    message naming what is missing.
+
+def _check_against_card(provider: Any, path: Path) -> None:
+    """The network's input must be (1, 3 + len(extra_channels), H, W) with the card's
+    ``input_size``, and one run on zeros must give a finite (1, 1, H, W) depth."""
+    card = provider.card
+    inputs = provider.session.get_inputs()
+    shape = list(inputs[0].shape) if inputs else []
+    h, w = (int(v) for v in card["input_size"])
+    channels = 3 + len(card["extra_channels"])
+    if len(shape) != 4:
+        raise ModelLoadError(f"{path.name}: network input has shape {shape}, expected "
+                             f"(1, {channels}, {h}, {w})")
+    for axis, want, what in ((1, channels, "channels (3 + extra_channels of the card)"),
+                             (2, h, "height (card input_size)"),
+                             (3, w, "width (card input_size)")):
+        if isinstance(shape[axis], int) and shape[axis] != want:
+            raise ModelLoadError(f"{path.name}: network input has {shape[axis]} {what.split()[0]}"
+                                 f" but the card says {want} {what}")
+    x = np.zeros((1, channels, h, w), dtype=np.float32)
+    (y,) = provider.session.run([provider.output_name], {provider.input_name: x})
+    if y.ndim != 4 or y.shape[1] != 1 or not np.isfinite(y).all():
+        raise ModelLoadError(f"{path.name}: network output on a test input has shape "
+                             f"{tuple(y.shape)} or non-finite values; expected (1, 1, H, W)")
+
+
+def load_model(path: Path) -> ModelInfo:
+    """Load the ONNX depth model at ``path`` (its card ``<stem>.json`` beside it), once,
+    and check it against its card (input channels and size, one test run).
+
+    Raises ``FileNotFoundError`` when it is missing and :class:`ModelLoadError` (one line,
+    naming the file) when it cannot serve.
     """
     from dchm.depth import OnnxDepth
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"depth model not found: {path}")
-    provider = OnnxDepth(path)
+    try:
+        provider = OnnxDepth(path)
+        _check_against_card(provider, path)
+    except ModelLoadError:
+        raise
+    except Exception as exc:  # onnxruntime raises its own types for corrupt files
+        first = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else ""
+        raise ModelLoadError(f"depth model {path} cannot be loaded: "
+                             f"{type(exc).__name__}: {first}") from None
     return ModelInfo(str(path), provider.name, dict(provider.card), provider)
+
+
+class ModelRegistry:
+    """The model folder: models chosen by name, each loaded once and shared.
+
+    ``default`` is the model scenes get when they name none (``Settings.model_path`` or
+    the folder's first model), loaded at start-up. Others load on first use by a scene;
+    a name that is malformed or not in the folder is :class:`UnknownModel` (422) and
+    opens nothing.
+    """
+
+    def __init__(self, folder: Path, default: ModelInfo | None = None) -> None:
+        self.folder = Path(folder)
+        self.default = default
+        self._loaded: dict[str, ModelInfo] = {}
+        self._lock = threading.Lock()
+        if default is not None:
+            self._loaded[Path(default.path).stem] = default
+
+    def available(self) -> list[str]:
+        return available_models(self.folder)
+
+    def loaded(self) -> dict[str, ModelInfo]:
+        with self._lock:
+            return dict(self._loaded)
+
+    def get(self, name: str | None) -> ModelInfo | None:
+        """The model named ``name`` (``None``: the default), loading it once."""
+        if name is None:
+            return self.default
+        try:
+            path = model_file(self.folder, name)
+        except ModelNameError as exc:
+            raise UnknownModel(f"field 'depth_model': {exc}") from None
+        with self._lock:
+            info = self._loaded.get(name)
+            if info is None:
+                try:
+                    info = load_model(path)
+                except (ModelLoadError, FileNotFoundError) as exc:
+                    raise UnknownModel(f"field 'depth_model': {exc}") from None
+                self._loaded[name] = info
+            return info
+
+    def segmentation_file(self, name: str) -> Path:
+        """An ONNX segmentation model of the folder by name (``<name>.onnx``)."""
+        try:
+            return model_file(self.folder, name)
+        except ModelNameError as exc:
+            raise UnknownModel(f"field 'segmentation_model': {exc}") from None
 
 
 # -- the seam to the detector core ---------------------------------------------------------
 @dataclass
 class DetectionOutput:
-    """Detections as plain data: ``[(x_m, y_m, confidence, views)]`` and per-stage ms."""
+    """The detector's detections (:class:`dchm.pipeline.Detection`, the one detection type
+    until the JSON edge) and its per-stage milliseconds."""
 
-    detections: list[tuple[float, float, float, list[str]]]
+    detections: list[Detection]
     timings_ms: dict[str, float]
 
 
 def detector_config(config: Mapping[str, Any] | None, *, segmenter: str, depth: str,
-                    method: str, model: ModelInfo | None) -> Any:
+                    method: str, model: ModelInfo | None,
+                    segmentation_model: str | None = None) -> Any:
     """The :class:`dchm.config.DetectorConfig` for a scene: JSON overrides + the choices.
 
     Raises :class:`ServiceInputError` naming the bad field.
@@ -190,10 +302,16 @@ def detector_config(config: Mapping[str, Any] | None, *, segmenter: str, depth: 
                     "depth 'onnx' asked for but no ONNX depth model is loaded; use depth "
                     "'cardboard' or start the service with --model")
             depth_over["model_path"] = model.path
-        return cfg.replace(method=method, segmentation={"kind": segmenter}, depth=depth_over)
+        seg_over: dict[str, Any] = {"kind": segmenter}
+        if segmenter == "onnx":
+            if segmentation_model is None:
+                raise ServiceInputError("segmenter 'onnx' needs a 'segmentation_model' field "
+                                        "naming a model of the service's model folder")
+            seg_over["onnx_model"] = segmentation_model
+        return cfg.replace(method=method, segmentation=seg_over, depth=depth_over)
     except ServiceInputError:
         raise
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ServiceInputError(f"config: {exc}") from None
 
 
@@ -206,16 +324,20 @@ def build_detector(
     backgrounds: Mapping[str, np.ndarray] | None,
     config: Mapping[str, Any] | None,
     model: ModelInfo | None,
-) -> Any:
+    segmentation_model: str | None = None,
+) -> Detector:
     """A ready :class:`dchm.pipeline.Detector` for these choices (the seam to the core).
 
-    Raises :class:`ServiceInputError` when the choice cannot be served (``onnx`` depth
-    without a loaded model, an unknown DetectorConfig field, ...).
+    ``segmentation_model``: the path of an ONNX segmentation model the runtime resolved
+    from the model folder (segmenter ``onnx``). Raises :class:`ServiceInputError` when the
+    choice cannot be served (``onnx`` depth without a loaded model, an unknown
+    DetectorConfig field, ...).
     """
     from dchm.pipeline import Detector
     from dchm.segmentation import BackgroundSegmenter
 
-    cfg = detector_config(config, segmenter=segmenter, depth=depth, method=method, model=model)
+    cfg = detector_config(config, segmenter=segmenter, depth=depth, method=method, model=model,
+                          segmentation_model=segmentation_model)
     try:
         seg = None
         if segmenter == "background":
@@ -224,11 +346,11 @@ def build_detector(
                 seg.fit(dict(backgrounds))
         provider = model.provider if (depth == "onnx" and model is not None) else None
         return Detector(calibration, config=cfg, segmenter=seg, depth=provider)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ServiceInputError(f"detector: {exc}") from None
 
 
-def run_detector(detector: Any, images: Mapping[str, np.ndarray],
+def run_detector(detector: Detector, images: Mapping[str, np.ndarray],
                  masks: Mapping[str, np.ndarray] | None,
                  depths: Mapping[str, np.ndarray] | None,
                  lock: threading.Lock | None = None) -> DetectionOutput:
@@ -247,9 +369,8 @@ def run_detector(detector: Any, images: Mapping[str, np.ndarray],
             res = detector.detect(dict(images), masks=masks, depths=depths)
     except FrameSetError as exc:
         raise ServiceInputError(str(exc)) from None
-    dets = [(float(d.x), float(d.y), float(d.confidence), [str(v) for v in d.views])
-            for d in res.detections]
-    return DetectionOutput(dets, {str(k): float(v) for k, v in res.timings_ms.items()})
+    return DetectionOutput(list(res.detections),
+                           {str(k): float(v) for k, v in res.timings_ms.items()})
 
 
 def calibration_key(calibration: Calibration) -> str:
@@ -310,10 +431,11 @@ class Prepared:
     ``detect`` is a pure function and may run in several threads; revision: the scene's.
     """
 
-    detector: Any
+    detector: Detector
     factors: dict[str, int]
     lock: threading.Lock | None
     revision: int = 0
+    model: str | None = None  # the depth model's name when ONNX depth serves it
 
 
 def _needs_lock(segmenter: str, depth: str,
@@ -327,41 +449,56 @@ def _needs_lock(segmenter: str, depth: str,
 
 
 class Runtime:
-    """Everything loaded once per process and handed to routes through a dependency."""
+    """Everything loaded once per process and handed to routes through a dependency.
+
+    models: the model folder (:class:`ModelRegistry`); store: per-scene state; admission:
+    the detection (and registration) slots; a detector cache per scene revision and a
+    small LRU of ad-hoc detectors; the memory those detectors keep, estimated before they
+    are built and bounded by ``max_scene_mb`` / ``max_total_scene_mb``.
+    """
 
     #: Ad-hoc (calibration-part) detectors kept, least recently used dropped first.
     ADHOC_CACHE = 8
 
     def __init__(self, settings: Settings, model: ModelInfo | None = None,
                  store: SceneStore | None = None, model_error: str | None = None,
-                 detector_factory: Callable[..., Any] | None = None) -> None:
+                 detector_factory: Callable[..., Any] | None = None,
+                 models: ModelRegistry | None = None) -> None:
         self.settings = settings
         #: ``build_detector`` unless replaced (same keyword signature).
         self.detector_factory = detector_factory or build_detector
-        self.model = model
+        self.models = models or ModelRegistry(settings.resolved_model_dir(), model)
+        if model is not None and self.models.default is None:
+            self.models.default = model
         self.model_error = model_error
         self.store: SceneStore = store or InMemorySceneStore(settings.max_scenes)
         self.admission = Admission(settings.workers, settings.max_queue)
         self._detectors: dict[str, Prepared] = {}
         self._adhoc: OrderedDict[str, Prepared] = OrderedDict()
+        self._memory: dict[str, int] = {}  # "scene:<id>" / "adhoc:<key>" -> bytes kept
         self._lock = threading.Lock()
         self.started = time.time()
 
+    @property
+    def model(self) -> ModelInfo | None:
+        """The default depth model (scenes that name none), or ``None``."""
+        return self.models.default
+
     @classmethod
     def start(cls, settings: Settings) -> Runtime:
-        """Load the depth model named by the settings (or the shipped one), once."""
-        model, error = None, None
+        """Load the default depth model (``model_path`` or the model folder's first), once.
+
+        A model that is missing or cannot serve raises (``FileNotFoundError``,
+        :class:`ModelLoadError`): ``dchm serve`` prints it as one line and exits 2.
+        """
+        model = None
         path = settings.resolved_model_path()
         if path is not None:
-            try:
-                model = load_model(path)
-                log.info("loaded depth model %s (%s)", model.name, path)
-            except (OSError, ValueError, ImportError, AttributeError) as exc:
-                if settings.model_path is not None:
-                    raise  # asked for explicitly: fail at start-up
-                error = f"shipped model {path} not loaded: {exc}"
-                log.warning("%s; depth falls back to cardboard", error)
-        return cls(settings, model, model_error=error)
+            model = load_model(path)
+            log.info("loaded depth model %s (%s)", model.name, path)
+        runtime = cls(settings, model)
+        log.info("model folder %s: %s", runtime.models.folder, runtime.models.available())
+        return runtime
 
     @property
     def depth_default(self) -> str:
@@ -369,37 +506,97 @@ class Runtime:
         d = self.settings.depth_default
         return "cardboard" if d == "onnx" and self.model is None else d
 
-    def resolve_depth(self, depth: str | None) -> str:
+    def resolve_depth(self, depth: str | None, depth_model: str | None = None) -> str:
         if depth is None:
-            return self.depth_default
-        if depth == "onnx" and self.model is None:
+            return "onnx" if depth_model is not None else self.depth_default
+        if depth == "onnx" and self.model is None and depth_model is None:
             raise ServiceInputError("depth 'onnx' asked for but no ONNX depth model is loaded; "
-                                    "use depth 'cardboard' (or start the service with --model)")
+                                    "use depth 'cardboard', name a model of the model folder "
+                                    "in 'depth_model', or start the service with --model")
+        if depth != "onnx" and depth_model is not None:
+            raise ServiceInputError(f"field 'depth_model' needs depth 'onnx', got {depth!r}")
         return depth
 
+    # -- memory -----------------------------------------------------------------------
+    def memory_bytes(self) -> int:
+        with self._lock:
+            return sum(self._memory.values())
+
+    def _reserve(self, key: str, calibration: Calibration, cfg: Any, backgrounds: bool) -> None:
+        """Count what a detector for ``key`` will keep, or refuse before building it."""
+        need = scene_memory_bytes(calibration, backgrounds=backgrounds,
+                                  bg_history=int(cfg.segmentation.bg_history),
+                                  max_side=int(cfg.fusion.max_side))
+        mib = 1024 * 1024
+        if need > self.settings.max_scene_mb * mib:
+            raise ServiceInputError(
+                f"this scene would keep about {need / mib:.0f} MiB (background frames and "
+                f"history), more than the limit of {self.settings.max_scene_mb:g} MiB "
+                "(setting max_scene_mb)")
+        with self._lock:
+            others = sum(v for k, v in self._memory.items() if k != key)
+            if others + need > self.settings.max_total_scene_mb * mib:
+                raise CapacityFull(
+                    f"scene memory budget full: {others / mib:.0f} MiB kept + {need / mib:.0f} "
+                    f"MiB > {self.settings.max_total_scene_mb:g} MiB (setting "
+                    "max_total_scene_mb); delete a scene first")
+            self._memory[key] = need
+
+    # -- detectors --------------------------------------------------------------------
     def _build(self, calibration: Calibration, *, segmenter: str, depth: str, method: str,
                backgrounds: Mapping[str, np.ndarray] | None,
-               config: Mapping[str, Any] | None, revision: int = 0) -> Prepared:
+               config: Mapping[str, Any] | None, revision: int = 0,
+               depth_model: str | None = None, segmentation_model: str | None = None,
+               memory_key: str | None = None) -> Prepared:
+        model = self.models.get(depth_model) if depth == "onnx" else None
+        seg_path = (str(self.models.segmentation_file(segmentation_model))
+                    if segmenter == "onnx" and segmentation_model else None)
+        cfg = detector_config(config, segmenter=segmenter, depth=depth, method=method,
+                              model=model, segmentation_model=seg_path)
+        if memory_key is not None:
+            self._reserve(memory_key, calibration, cfg, bool(backgrounds))
         factors = {c.name: 1 for c in calibration.cameras}
         if self.settings.reduced_decode:
-            cfg = detector_config(config, segmenter=segmenter, depth=depth, method=method,
-                                  model=self.model)
             factors = decode_factors(calibration, cfg)
-        det = self.detector_factory(reduced_calibration(calibration, factors),
-                                    segmenter=segmenter, depth=depth, method=method,
-                                    backgrounds=backgrounds, config=config, model=self.model)
+        kw: dict[str, Any] = {}
+        if seg_path is not None:
+            kw["segmentation_model"] = seg_path
+        try:
+            det = self.detector_factory(reduced_calibration(calibration, factors),
+                                        segmenter=segmenter, depth=depth, method=method,
+                                        backgrounds=backgrounds, config=config, model=model,
+                                        **kw)
+        except BaseException:
+            if memory_key is not None:
+                with self._lock:
+                    self._memory.pop(memory_key, None)
+            raise
         lock = threading.Lock() if _needs_lock(segmenter, depth, backgrounds) else None
-        return Prepared(det, factors, lock, revision)
+        return Prepared(det, factors, lock, revision, model.name if model else None)
 
-    def _build_scene(self, scene: SceneState) -> Prepared:
+    def _build_scene(self, scene: SceneState, memory_key: str | None = None) -> Prepared:
         return self._build(scene.calibration, segmenter=scene.segmenter, depth=scene.depth,
                            method=scene.method, backgrounds=scene.backgrounds,
-                           config=scene.config, revision=scene.revision)
+                           config=scene.config, revision=scene.revision,
+                           depth_model=scene.depth_model,
+                           segmentation_model=scene.segmentation_model,
+                           memory_key=memory_key)
 
     def register(self, scene: SceneState) -> SceneState:
-        """Build the scene's detector (so a bad choice fails now, with 422), then store it."""
-        prepared = self._build_scene(scene)
-        stored = self.store.put(scene)
+        """Build the scene's detector (so a bad choice fails now, with 422, and memory is
+        counted before anything is kept), then store it."""
+        key = f"scene:{scene.scene_id}"
+        with self._lock:
+            previous = self._memory.pop(key, None)
+        try:
+            prepared = self._build_scene(scene, memory_key=key)
+            stored = self.store.put(scene)
+        except BaseException:
+            with self._lock:
+                self._memory.pop(key, None)
+                if previous is not None:
+                    self._memory[key] = previous
+            raise
         prepared.revision = stored.revision
         with self._lock:
             self._detectors[stored.scene_id] = prepared
@@ -417,31 +614,38 @@ class Runtime:
         return prepared
 
     def adhoc_detector(self, calibration: Calibration, *, segmenter: str, depth: str,
-                       method: str, backgrounds: Mapping[str, np.ndarray] | None) -> Prepared:
+                       method: str, backgrounds: Mapping[str, np.ndarray] | None,
+                       depth_model: str | None = None) -> Prepared:
         """A detector for a request that carries its own calibration (no scene state).
 
         Cached by (calibration hash, choices) when no background frames come with the
         request, so repeated requests skip the set-up (and an online background model
         learns across them); with background parts it is built fresh, since the request
-        is then a pure function of its parts.
+        is then a pure function of its parts. Cached ones count against the memory budget.
         """
         if backgrounds:
             return self._build(calibration, segmenter=segmenter, depth=depth, method=method,
-                               backgrounds=backgrounds, config=None)
-        key = f"{calibration_key(calibration)}:{segmenter}:{depth}:{method}"
+                               backgrounds=backgrounds, config=None, depth_model=depth_model)
+        key = f"{calibration_key(calibration)}:{segmenter}:{depth}:{method}:{depth_model}"
         with self._lock:
             cached = self._adhoc.get(key)
             if cached is not None:
                 self._adhoc.move_to_end(key)
                 return cached
+            while len(self._adhoc) >= self.ADHOC_CACHE:
+                old, _ = self._adhoc.popitem(last=False)
+                self._memory.pop(f"adhoc:{old}", None)
         prepared = self._build(calibration, segmenter=segmenter, depth=depth, method=method,
-                               backgrounds=None, config=None)
+                               backgrounds=None, config=None, depth_model=depth_model,
+                               memory_key=f"adhoc:{key}")
         with self._lock:
             self._adhoc[key] = prepared
             while len(self._adhoc) > self.ADHOC_CACHE:
-                self._adhoc.popitem(last=False)
+                old, _ = self._adhoc.popitem(last=False)
+                self._memory.pop(f"adhoc:{old}", None)
         return prepared
 
     def forget(self, scene_id: str) -> None:
         with self._lock:
             self._detectors.pop(scene_id, None)
+            self._memory.pop(f"scene:{scene_id}", None)

@@ -4,16 +4,20 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
+
+from .choices import DepthKind, Method, Segmenter
 
 __all__ = [
     "ErrorResponse",
     "HealthResponse",
     "ModelSummary",
+    "ModelFolder",
     "QueueStatus",
     "CameraSummary",
     "SceneSummary",
     "SceneList",
+    "ReadyResponse",
     "Detection",
     "DetectResponse",
 ]
@@ -31,6 +35,13 @@ class ModelSummary(BaseModel):
     card: dict[str, Any] = Field(default_factory=dict, description="model card summary")
 
 
+class ModelFolder(BaseModel):
+    folder: str = Field(..., description="the service's model folder (models are chosen "
+                        "from it by name)")
+    available: list[str] = Field(..., description="model names in the folder (with a card)")
+    loaded: list[str] = Field(..., description="models loaded (each once, shared by scenes)")
+
+
 class QueueStatus(BaseModel):
     workers: int = Field(..., description="detections that run at once")
     max_queue: int = Field(..., description="requests that may wait for a worker")
@@ -39,12 +50,19 @@ class QueueStatus(BaseModel):
     waiting: int
     served: int
     refused: int = Field(..., description="requests answered 503 since start")
+    reading: int = Field(0, description="request bodies being read (before admission; "
+                         "they hold no slot)")
 
 
 class HealthResponse(BaseModel):
     status: Literal["ok"] = "ok"
+    ready: bool = Field(..., description="a detection would be admitted now (a slot is "
+                        "free); false while every slot is taken")
     version: str
-    model: ModelSummary | None = Field(None, description="the loaded ONNX depth model, if any")
+    model: ModelSummary | None = Field(None, description="the default ONNX depth model, if any")
+    models: ModelFolder
+    memory_mb: float = Field(..., description="memory the scenes' and ad-hoc detectors keep "
+                             "(estimate), MiB")
     model_note: str | None = Field(None, description="why no model is loaded, when none is")
     depth_default: str = Field(..., description="depth provider for scenes that choose none")
     segmenter_default: str
@@ -68,9 +86,12 @@ class SceneSummary(BaseModel):
     cameras: list[CameraSummary]
     ground: dict[str, list[float]] = Field(
         ..., description="{'x_range': [lo, hi], 'y_range': [lo, hi]}, metres")
-    segmenter: str
-    depth: str
-    method: str
+    segmenter: Segmenter
+    depth: DepthKind
+    method: Method
+    depth_model: str | None = Field(None, description="the scene's depth model (a name in "
+                                    "the model folder); null = the service's default")
+    segmentation_model: str | None = None
     config: dict[str, Any] = Field(default_factory=dict, description="DetectorConfig overrides")
     background: Literal["frames", "online", "none"] = Field(
         ..., description="frames = registered background frames; online = learned from posted "
@@ -78,6 +99,10 @@ class SceneSummary(BaseModel):
 
 
 class Detection(BaseModel):
+    """One person: built straight from :class:`dchm.pipeline.Detection` (attributes)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
     x: float = Field(..., description="ground position, metres")
     y: float = Field(..., description="ground position, metres")
     confidence: float
@@ -90,11 +115,16 @@ class DetectResponse(BaseModel):
         ..., description="per-stage milliseconds: decode, queue, the detector's stages, total")
     scene: str | None = Field(None, description="scene id, or null for an ad-hoc calibration")
     model: str | None = Field(None, description="depth model name when ONNX depth was used")
-    segmenter: str
-    depth: str
-    method: str
+    segmenter: Segmenter
+    depth: DepthKind
+    method: Method
     cameras: list[str]
 
 
 class SceneList(BaseModel):
     scenes: list[str]
+
+
+class ReadyResponse(BaseModel):
+    ready: bool = Field(..., description="a detection would be admitted now")
+    queue: QueueStatus

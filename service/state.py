@@ -18,11 +18,14 @@ import re
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from dchm.calibration import Calibration
+
+from .choices import DepthKind as Depth
+from .choices import Method, Segmenter
 
 __all__ = [
     "SCENE_ID_PATTERN",
@@ -36,10 +39,6 @@ __all__ = [
 #: Allowed scene ids: 1 to 64 of letters, digits, ``_`` and ``-``.
 SCENE_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 _SCENE_ID_RE = re.compile(SCENE_ID_PATTERN)
-
-Segmenter = Literal["background", "given", "onnx"]
-Depth = Literal["onnx", "cardboard", "oracle"]
-Method = Literal["dchm", "footpoint"]
 
 
 def valid_scene_id(scene_id: str) -> bool:
@@ -62,6 +61,9 @@ class SceneState:
         (then the background segmenter learns an online model from the posted frames).
     segmenter, depth, method: the choices for this scene.
     config: DetectorConfig overrides as nested JSON (``{"clustering": {"eps": 0.3}}``).
+    depth_model: name of the scene's depth model in the model folder (``None``: the
+        service's default model).
+    segmentation_model: name of an ONNX segmentation model in the folder (segmenter onnx).
     revision: increases on every ``put`` of the same id (detector caches key on it).
     created: UNIX time of this revision.
     """
@@ -73,6 +75,8 @@ class SceneState:
     depth: Depth
     method: Method
     config: dict[str, Any] = field(default_factory=dict)
+    depth_model: str | None = None
+    segmentation_model: str | None = None
     revision: int = 0
     created: float = field(default_factory=time.time)
 
@@ -123,6 +127,8 @@ class InMemorySceneStore:
                 depth=state.depth,
                 method=state.method,
                 config=dict(state.config),
+                depth_model=state.depth_model,
+                segmentation_model=state.segmentation_model,
                 revision=self._revision,
                 created=time.time(),
             )

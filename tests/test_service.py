@@ -102,8 +102,9 @@ def test_openapi_lists_every_route_with_schemas(client: TestClient) -> None:
     spec = client.get("/openapi.json").json()
     paths = spec["paths"]
     expected = {("/health", "get"), ("/scenes/{scene_id}", "put"), ("/scenes/{scene_id}", "get"),
-                ("/scenes/{scene_id}", "delete"), ("/scenes", "get"), ("/detect", "post")}
-    assert {(p, m) for p, ops in paths.items() for m in ops} == expected
+                ("/scenes/{scene_id}", "delete"), ("/scenes", "get"), ("/detect", "post"),
+                ("/ready", "get")}
+    assert {(p, m) for p, ops in paths.items() for m in ops} == expected | {("/metrics", "get")}
     for p, m in expected:
         ok = paths[p][m]["responses"]["200"]["content"]["application/json"]["schema"]
         assert "$ref" in ok, (p, m)
@@ -213,7 +214,7 @@ def test_undecodable_image_is_422(client: TestClient, scene: Dataset) -> None:
              for f in frame_files(scene, 0)]
     r = client.post("/detect", data={"scene": "site"}, files=files)
     assert r.status_code == 422
-    assert "'C2'" in detail(r) and "decode" in detail(r)
+    assert "'C2'" in detail(r) and "not a PNG or JPEG" in detail(r)
 
 
 def test_image_size_mismatch_is_422(client: TestClient, scene: Dataset) -> None:
@@ -352,7 +353,7 @@ def test_detect_background_cardboard_matches_in_process_detector(client: TestCli
         assert r.status_code == 200, r.text
         got = [(d["x"], d["y"], d["confidence"]) for d in r.json()["detections"]]
         local = run_detector(det, scene.load_frame(frame).images, None, None)
-        want = [(x, y, c) for x, y, c, _ in local.detections]
+        want = [(d.x, d.y, d.confidence) for d in local.detections]
         assert np.allclose(np.array(got).reshape(-1, 3), np.array(want).reshape(-1, 3))
         if got:
             gt_err, _ = _matches(scene.ground_truth(frame).positions,
@@ -413,7 +414,11 @@ def test_service_dockerfile_is_slim_and_copies_existing_files() -> None:
 
 # -- decoding at reduced scale ----------------------------------------------------------------
 def test_image_header_size_png_and_jpeg() -> None:
-    from service.forms import image_header_size
+    from dchm.imageio import image_info
+
+    def image_header_size(data: bytes) -> tuple[int, int] | None:
+        info = image_info(data)
+        return None if info is None else (info.width, info.height)
 
     img = np.random.default_rng(0).integers(0, 255, (37, 91, 3), np.uint8)  # H != W
     assert image_header_size(encode_image(img, ".png")) == (91, 37)
@@ -457,7 +462,7 @@ def test_reduced_decode_gives_the_full_size_answer(client: TestClient,
     det = build_detector(ds.calibration, segmenter="given", depth="oracle", method="dchm",
                          backgrounds=None, config=config, model=None)
     fs = ds.load_frame(0)
-    want = np.array([[x, y] for x, y, _, _ in
+    want = np.array([[d.x, d.y] for d in
                      run_detector(det, fs.images, fs.masks, fs.depths).detections])
     assert got.shape == want.shape and len(got) >= 1
     assert np.allclose(got, want, atol=1e-6)
@@ -553,7 +558,8 @@ def test_event_loop_stays_free_while_a_detection_runs(scene: Dataset) -> None:
             release.set()
             t.join(30)
         assert result["code"] == 200
-        assert c.get("/health").json()["queue"]["served"] == 1
+        # served: admitted work, the registration included
+        assert c.get("/health").json()["queue"]["served"] == 2
 
 
 def test_serve_arguments_map_to_settings() -> None:
@@ -601,4 +607,4 @@ def test_two_workers_run_two_detections_at_once(scene: Dataset) -> None:
         for t in threads:
             t.join(60)
         assert codes == [200, 200]
-        assert c.get("/health").json()["queue"]["served"] == 2
+        assert c.get("/health").json()["queue"]["served"] == 3  # + the registration

@@ -33,6 +33,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="DetectorConfig overrides, JSON")
     p.add_argument("--model", default=None, help="ONNX depth model for --local (default: the "
                    "shipped one)")
+    p.add_argument("--model-name", default=None,
+                   help="register the scene with this depth model of the service's model "
+                        "folder, by name (e.g. 'site' for models/site.onnx); default: the "
+                        "service's default model")
+    p.add_argument("--model-dir", default=None, help="model folder for --local with "
+                   "--model-name (default: the shipped models)")
+    p.add_argument("--token", default=None, help="bearer token of a service started with "
+                   "DCHM_AUTH_TOKEN (default: $DCHM_TOKEN)")
     p.add_argument("--plots", default=None, help="folder for bird's-eye-view PNGs")
     p.add_argument("--scene", default=None, help="scene id to register (default: folder name)")
     p.add_argument("--max-frames", type=int, default=None, help="replay at most N frames")
@@ -57,20 +65,29 @@ def run(args: argparse.Namespace) -> int:
     opts = ReplayOptions(split=args.split, segmenter=args.segmenter, depth=args.depth,
                          method=args.method, background=args.background, scene_id=args.scene,
                          config=config, plots=Path(args.plots) if args.plots else None,
-                         max_frames=args.max_frames, progress=not args.no_progress)
+                         max_frames=args.max_frames, progress=not args.no_progress,
+                         model_name=args.model_name)
     if args.local:
-        from service.core.config import find_shipped_model
+        from service.core.config import Settings, find_shipped_model
         from service.runtime import load_model
 
-        path = Path(args.model) if args.model else find_shipped_model()
-        model = load_model(path) if path is not None and args.depth in (None, "onnx") else None
-        if args.depth == "onnx" and model is None:
-            raise ValueError("--depth onnx: no ONNX depth model (give --model)")
-        res = replay(ds, LocalBackend(model), opts, out=args.out)
+        settings = Settings(no_model=True, model_dir=args.model_dir)
+        path = (Path(args.model) if args.model
+                else find_shipped_model(settings.resolved_model_dir()))
+        model = (load_model(path) if path is not None and args.depth in (None, "onnx")
+                 and args.model_name is None else None)
+        if args.depth == "onnx" and model is None and args.model_name is None:
+            raise ValueError("--depth onnx: no ONNX depth model (give --model or --model-name)")
+        res = replay(ds, LocalBackend(model, settings), opts, out=args.out)
     else:
+        import os
+
         import httpx
 
-        with httpx.Client(base_url=args.url.rstrip("/"), timeout=args.timeout) as client:
+        token = args.token or os.environ.get("DCHM_TOKEN")
+        headers = {"Authorization": f"Bearer {token}"} if token else None
+        with httpx.Client(base_url=args.url.rstrip("/"), timeout=args.timeout,
+                          headers=headers) as client:
             res = replay(ds, HttpBackend(client), opts, out=args.out)
     return report(res, args.out)
 

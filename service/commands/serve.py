@@ -13,7 +13,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None,
                    help="ONNX depth model with its card JSON beside it (default: the shipped "
                         "models/*.onnx if any, else depth falls back to cardboard)")
-    p.add_argument("--no-model", action="store_true", help="load no depth model")
+    p.add_argument("--no-model", action="store_true", help="load no default depth model")
+    p.add_argument("--model-dir", default=None,
+                   help="the model folder: scenes name their depth model from it "
+                        "(default: the shipped models/, DCHM_MODEL_DIR); the default model is "
+                        "its first unless --model is given")
     p.add_argument("--workers", type=int, default=None,
                    help="detections run at once (default 2, DCHM_WORKERS)")
     p.add_argument("--max-queue", type=int, default=None,
@@ -31,6 +35,7 @@ def settings_from_args(args: argparse.Namespace):  # -> Settings (import kept la
 
     over: dict[str, object] = {}
     for arg, key in (("host", "host"), ("port", "port"), ("model", "model_path"),
+                     ("model_dir", "model_dir"),
                      ("workers", "workers"), ("max_queue", "max_queue"),
                      ("depth", "depth_default"), ("segmenter", "segmenter_default")):
         v = getattr(args, arg, None)
@@ -55,10 +60,15 @@ def run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         raise ValueError(f"bad settings: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}"
                          ) from None
-    # Load the model here, so that a bad --model is one error line (exit 2), not a traceback
+    # Load the model here, so that a bad model is one error line (exit 2), not a traceback
     # from inside uvicorn's lifespan.
-    app = create_app(settings, runtime=Runtime.start(settings))
-    print(f"dchm serve: http://{settings.host}:{settings.port} (docs at /docs)", flush=True)
+    runtime = Runtime.start(settings)
+    app = create_app(settings, runtime=runtime)
+    m = runtime.model
+    print(f"dchm serve: http://{settings.host}:{settings.port} (docs at /docs); depth model "
+          f"{m.name + ' (' + m.path + ')' if m else 'none (cardboard)'}; model folder "
+          f"{runtime.models.folder}: {runtime.models.available()}"
+          f"{'; bearer token required' if settings.auth_token else ''}", flush=True)
     uvicorn.run(app, host=settings.host, port=settings.port,
                 log_level=settings.log_level, access_log=False)
     return 0

@@ -5,7 +5,14 @@ Every limit the service enforces is a field here, with its default and unit:
 * ``max_request_bytes`` -> 413 (checked on ``Content-Length`` and while streaming the body);
 * ``workers`` detections run at once (in a thread pool, so the event loop stays free);
 * ``max_queue`` more may wait; beyond ``workers + max_queue`` in flight -> 503 with
-  ``Retry-After: retry_after_s``.
+  ``Retry-After: retry_after_s`` (scene registrations share these slots);
+* ``body_timeout_s``: a body must arrive within this many seconds (else 408), and it is read
+  whole *before* a detection slot is taken, so slow senders cannot hold slots;
+* ``max_image_pixels`` (per image, checked from the PNG / JPEG header before decoding),
+  ``max_cameras``, ``max_mask_labels``, ``max_bg_history``, ``max_scene_mb`` (memory a
+  scene may keep) and ``max_total_scene_mb`` (all scenes and ad-hoc detectors together);
+* ``model_dir``: the only folder models are loaded from, by name (no request names a path);
+* ``auth_token``: when set, every route but ``/health`` needs ``Authorization: Bearer <token>``.
 """
 
 from __future__ import annotations
@@ -15,15 +22,14 @@ import logging
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from dchm.models import SHIPPED_MODELS_DIR as MODELS_DIR
 
 __all__ = ["Settings", "find_shipped_model", "MODELS_DIR"]
 
 log = logging.getLogger(__name__)
-
-#: Where the shipped ONNX depth model(s) live: ``<repo>/models/*.onnx`` + a card JSON each.
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 
 SegmenterKind = Literal["background", "given", "onnx"]
 DepthKind = Literal["onnx", "cardboard", "oracle"]
@@ -80,16 +86,47 @@ class Settings(BaseSettings):
     #: Most scenes kept; registering one more is refused with 409.
     max_scenes: int = Field(256, ge=1)
     log_level: str = "info"
+    #: The model folder: depth (and segmentation) models are loaded from here only, chosen
+    #: by name (``<name>.onnx`` + card ``<name>.json``); default: the shipped ``models/``.
+    model_dir: Path | None = None
+    #: Seconds a request body may take to arrive (whole); slower -> 408. Bodies are read
+    #: before a detection slot is taken.
+    body_timeout_s: float = Field(30.0, gt=0, le=3600)
+    #: Most pixels of one image (camera view, background, mask, depth map; W x H), checked
+    #: from the header before decoding; also the largest calibrated camera.
+    max_image_pixels: int = Field(4096 * 3072, ge=1)
+    #: Most cameras in one calibration.
+    max_cameras: int = Field(16, ge=1, le=256)
+    #: Most distinct person labels in one mask (``given`` segmenter).
+    max_mask_labels: int = Field(1024, ge=1, le=65535)
+    #: Largest ``segmentation.bg_history`` a scene may ask for (frames kept per camera).
+    max_bg_history: int = Field(64, ge=1)
+    #: Memory one scene (or ad-hoc detector) may keep: background frames plus the online
+    #: background model's history, MiB (estimated from the calibration before building).
+    max_scene_mb: float = Field(512.0, gt=0)
+    #: Memory all scenes and ad-hoc detectors together may keep, MiB; beyond it -> 409.
+    max_total_scene_mb: float = Field(4096.0, gt=0)
+    #: Deepest JSON nesting accepted in a calibration or config (objects and arrays).
+    max_json_depth: int = Field(16, ge=2, le=200)
+    #: Optional bearer token: when set, every route but ``/health`` needs
+    #: ``Authorization: Bearer <token>`` (401 otherwise). Unset: no authentication.
+    auth_token: SecretStr | None = None
+    #: One log line per request (method, path, status, bytes, ms; never the body).
+    access_log: bool = True
 
-    @field_validator("model_path", mode="before")
+    @field_validator("model_path", "model_dir", "auth_token", mode="before")
     @classmethod
     def _empty_is_none(cls, v: object) -> object:
         return None if v == "" else v
 
+    def resolved_model_dir(self) -> Path:
+        """The model folder: ``model_dir`` if set, else the shipped models."""
+        return Path(self.model_dir) if self.model_dir is not None else MODELS_DIR
+
     def resolved_model_path(self) -> Path | None:
-        """The model to load: ``model_path`` if given, else the shipped one (or ``None``)."""
+        """The default model: ``model_path`` if given, else the first in the model folder."""
         if self.no_model:
             return None
         if self.model_path is not None:
             return Path(self.model_path)
-        return find_shipped_model()
+        return find_shipped_model(self.resolved_model_dir())

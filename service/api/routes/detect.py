@@ -2,13 +2,13 @@
 
 Multipart body: one image part per camera, named after it, plus either a ``scene`` field
 (a registered scene) or a ``calibration`` part (ad-hoc; then optional fields
-``segmenter``, ``depth``, ``method`` and optional ``background_<camera>`` parts). Optional
-per-camera ``mask_<camera>`` (16-bit PNG labels; the ``given`` segmenter) and
-``depth_<camera>`` (16-bit PNG, millimetres; ``oracle`` depth, for evaluation) parts.
+``segmenter``, ``depth``, ``method``, ``depth_model`` and optional ``background_<camera>``
+parts). Optional per-camera ``mask_<camera>`` (16-bit PNG labels; the ``given``
+segmenter) and ``depth_<camera>`` (16-bit PNG, millimetres; ``oracle`` depth) parts.
 
-An ad-hoc calibration is served without scene state, except that the background segmenter
-without background parts learns an online background model per calibration (cached by the
-calibration's hash); register a scene with ``PUT /scenes/{id}`` for a lasting site.
+The path: route -> :func:`~service.api.deps.read_parts` (the body was read whole by the
+middleware) -> :func:`service.detection.detect_parts` in a worker thread (parse and
+validate once, decode, detect) -> :class:`~service.schemas.DetectResponse`.
 """
 
 from __future__ import annotations
@@ -16,12 +16,13 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, Request
 
-from ...detection import UnknownScene, detect_parts
-from ...forms import DEPTHS, METHODS, SEGMENTERS
-from ...schemas import Detection, DetectResponse, ErrorResponse
+from ...choices import DEPTHS, METHODS, SEGMENTERS
+from ...detection import detect_parts
+from ...schemas import Detection, DetectResponse
 from ..deps import RuntimeDep, read_parts
+from ..errors import error_responses
 
 router = APIRouter(tags=["detect"])
 
@@ -35,13 +36,17 @@ _DETECT_BODY: dict[str, Any] = {
                     "properties": {
                         "scene": {"type": "string", "description": "a registered scene id"},
                         "calibration": {"type": "string", "description":
-                                        "ad-hoc calibration JSON instead of a scene"},
+                                        "ad-hoc calibration JSON (DESIGN.md schema) instead "
+                                        "of a scene"},
                         "segmenter": {"type": "string", "enum": list(SEGMENTERS),
                                       "description": "ad-hoc calibration only"},
                         "depth": {"type": "string", "enum": list(DEPTHS),
                                   "description": "ad-hoc calibration only"},
                         "method": {"type": "string", "enum": list(METHODS),
                                    "description": "ad-hoc calibration only"},
+                        "depth_model": {"type": "string", "pattern": "^[A-Za-z0-9_-]{1,64}$",
+                                        "description": "ad-hoc calibration only: a depth "
+                                        "model of the service's model folder, by name"},
                     },
                     "additionalProperties": {
                         "type": "string", "format": "binary",
@@ -51,6 +56,7 @@ _DETECT_BODY: dict[str, Any] = {
                         "background_<camera>: empty-site frame (ad-hoc calibration)",
                     },
                 },
+                "example": {"scene": "terrace", "C1": "<C1.jpg>", "C2": "<C2.jpg>"},
             },
         },
     }
@@ -60,30 +66,23 @@ _DETECT_BODY: dict[str, Any] = {
 @router.post(
     "/detect", response_model=DetectResponse, summary="Detect people in one frame set",
     openapi_extra=_DETECT_BODY,
-    responses={
-        404: {"model": ErrorResponse, "description": "unknown scene"},
-        413: {"model": ErrorResponse, "description": "request body too large"},
-        415: {"model": ErrorResponse, "description": "not a multipart body"},
-        422: {"model": ErrorResponse, "description": "missing / extra cameras, undecodable "
-              "image, size not matching the calibration, bad calibration JSON"},
-        503: {"model": ErrorResponse, "description": "busy: queue full; see Retry-After",
-              "headers": {"Retry-After": {"schema": {"type": "integer"},
-                                          "description": "seconds to wait"}}},
-    },
+    responses=error_responses(400, 401, 404, 408, 413, 415, 422, 503, what={
+        404: "unknown scene",
+        422: "missing / extra cameras, undecodable or corrupt image, size not matching the "
+             "calibration, bad calibration JSON, unknown model name"}),
 )
 async def detect(request: Request, runtime: RuntimeDep) -> DetectResponse:
     t0 = time.perf_counter()
     parts = await read_parts(request, runtime.settings)
     parse_ms = (time.perf_counter() - t0) * 1000.0
-    try:
-        result, queue_ms = await runtime.admission.run(detect_parts, runtime, parts)
-    except UnknownScene as exc:
-        raise HTTPException(404, str(exc)) from None
+    result, queue_ms = await runtime.admission.run(detect_parts, runtime, parts)
     timings = {"parse": round(parse_ms, 3), "queue": round(queue_ms, 3), **result.timings_ms,
                "total": round((time.perf_counter() - t0) * 1000.0, 3)}
+    metrics = getattr(request.app.state, "metrics", None)
+    if metrics is not None:
+        metrics.observe_stages(timings)
     return DetectResponse(
-        detections=[Detection(x=x, y=y, confidence=c, views=v)
-                    for x, y, c, v in result.detections],
+        detections=[Detection.model_validate(d) for d in result.detections],
         timings_ms=timings, scene=result.scene, model=result.model,
         segmenter=result.segmenter, depth=result.depth, method=result.method,
         cameras=result.cameras)

@@ -1,15 +1,19 @@
-"""``GET /health``: liveness plus which model, segmenter and depth are in use."""
+"""``GET /health`` (liveness, models, queue), ``GET /ready`` (a slot is free) and
+``GET /metrics`` (Prometheus text format)."""
 
 from __future__ import annotations
 
 import time
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
 
 import dchm
 
-from ...schemas import HealthResponse, ModelSummary, QueueStatus
+from ...metrics import CONTENT_TYPE_LATEST
+from ...schemas import HealthResponse, ModelFolder, ModelSummary, QueueStatus, ReadyResponse
 from ..deps import RuntimeDep
+from ..errors import error_responses
 
 router = APIRouter(tags=["health"])
 
@@ -21,8 +25,13 @@ def health(runtime: RuntimeDep) -> HealthResponse:
     if m is None and note is None:
         note = "no ONNX depth model loaded; depth 'onnx' falls back to 'cardboard'"
     return HealthResponse(
+        ready=runtime.admission.ready,
         version=dchm.__version__,
         model=ModelSummary(path=m.path, name=m.name, card=m.summary()) if m else None,
+        models=ModelFolder(folder=str(runtime.models.folder),
+                           available=runtime.models.available(),
+                           loaded=sorted(runtime.models.loaded())),
+        memory_mb=round(runtime.memory_bytes() / 2**20, 3),
         model_note=None if m else note,
         depth_default=runtime.depth_default,
         segmenter_default=runtime.settings.segmenter_default,
@@ -31,3 +40,21 @@ def health(runtime: RuntimeDep) -> HealthResponse:
         queue=QueueStatus(**runtime.admission.snapshot()),
         uptime_s=round(time.time() - runtime.started, 3),
     )
+
+
+@router.get("/ready", response_model=ReadyResponse, summary="Readiness: a slot is free",
+            responses={503: {"model": ReadyResponse, "description": "every slot is taken"},
+                       **error_responses(401)})
+def ready(runtime: RuntimeDep) -> JSONResponse:
+    snap = runtime.admission.snapshot()
+    body = ReadyResponse(ready=runtime.admission.ready, queue=QueueStatus(**snap))
+    return JSONResponse(body.model_dump(), status_code=200 if body.ready else 503)
+
+
+@router.get("/metrics", summary="Prometheus metrics (text exposition format)",
+            response_class=Response, responses={
+                200: {"content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}},
+                      "description": "requests by route and status, latency per stage, "
+                      "queue depth, refusals"}, **error_responses(401)})
+def metrics(request: Request, runtime: RuntimeDep) -> Response:
+    return Response(request.app.state.metrics.render(), media_type=CONTENT_TYPE_LATEST)
