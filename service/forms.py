@@ -105,11 +105,12 @@ def parse_calibration(text: str | bytes | Mapping[str, Any], limits: Settings) -
 
 def check_camera_names(names: Iterable[str]) -> None:
     """Camera names must not collide with the reserved part names or prefixes."""
-    bad = [n for n in names if n in RESERVED_FIELDS or n.startswith(PREFIXES)]
+    bad = [n for n in names if n in RESERVED_FIELDS or n.startswith(PREFIXES)
+           or any(p + n in RESERVED_FIELDS for p in PREFIXES)]
     if bad:
         raise ServiceInputError(
             f"bad calibration: camera names {bad} collide with reserved part names "
-            f"{list(RESERVED_FIELDS)} or prefixes {list(PREFIXES)}")
+            f"{list(RESERVED_FIELDS)} (also with a prefix {list(PREFIXES)} before them)")
 
 
 def parse_choice(value: object, name: str, options: tuple[str, ...]) -> str | None:
@@ -164,7 +165,8 @@ def split_parts(parts: Parts, cameras: list[str], *, allowed_prefixes: tuple[str
                 break
         else:
             extra.append(name)
-    text_cams = sorted(n for n in parts.fields if n in camset or n.startswith(PREFIXES))
+    text_cams = sorted(n for n in parts.fields if n not in RESERVED_FIELDS
+                       and (n in camset or n.startswith(PREFIXES)))
     if text_cams:
         raise ServiceInputError(f"parts {text_cams} came as text fields; send images as file "
                                 "parts (with a filename)")
