@@ -19,15 +19,18 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends libgomp1 \
     && rm -rf /var/lib/apt/lists/*
 
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md LICENSE ./
 COPY dchm ./dchm
 COPY service ./service
 # training/ is left out on purpose: `dchm train` then reports itself unavailable.
-# The shipped ONNX depth model(s) and their cards (the folder may be empty: depth then
-# falls back to 'cardboard' and /health says so).
+# The shipped ONNX depth model(s) and their cards: installed as package data
+# (dchm/shipped_models), the default model folder. Mount a folder of site models and set
+# DCHM_MODEL_DIR to serve those; set DCHM_AUTH_TOKEN so that every route but /health needs
+# `Authorization: Bearer <token>` (the image binds 0.0.0.0).
 COPY models ./models
 
-# The service extra only: fastapi, uvicorn, python-multipart, pydantic-settings, httpx.
+# The service extra only: fastapi, uvicorn, python-multipart, pydantic(-settings), httpx,
+# simplejpeg, prometheus-client, swagger-ui-bundle-v2.
 RUN pip install '.[service]' \
     && useradd --create-home --uid 10001 dchm
 

@@ -118,7 +118,8 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
             openapi_url="/openapi.json", title="DCHM API",
             swagger_js_url="/docs/static/swagger-ui-bundle.js",
             swagger_css_url="/docs/static/swagger-ui.css",
-            swagger_favicon_url="/docs/static/favicon-32x32.png")
+            swagger_favicon_url="/docs/static/favicon-32x32.png",
+            swagger_ui_parameters={"validatorUrl": None})  # no request leaves the site
 
     return app
 
