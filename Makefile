@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: demo test lint bench-accuracy bench-latency bench-train bench-simulate clean
+.PHONY: demo test lint bench-accuracy bench-latency bench-train bench-simulate bench-schema bench-fuzz clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -36,6 +36,14 @@ bench-latency: $(VENV)/.stamp-all
 
 bench-train: $(VENV)/.stamp-all
 	$(PY) bench/train_bench.py
+
+# The OpenAPI schema against the running service (schemathesis --checks all, bounded).
+bench-schema: $(VENV)/.stamp-all
+	$(PY) bench/schemathesis_run.py --max-examples 25
+
+# >= 1,000 malformed requests against the running service: all 4xx, no 5xx, bounded memory.
+bench-fuzz: $(VENV)/.stamp-all
+	$(PY) bench/fuzz_service.py
 
 bench-simulate: $(VENV)/.stamp-all
 	$(PY) bench/bench_simulate.py

@@ -10,6 +10,7 @@ package (no CDN; a plain page linking ``/openapi.json`` when that package is mis
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -19,6 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import dchm
 
@@ -92,6 +94,21 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     async def _full(request: Request, exc: CapacityFull) -> JSONResponse:
         return _answer(request, 409, str(exc), "capacity")
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # Allow: the documented methods of this path
+            methods: set[str] = set()
+            for template, ops in app.openapi().get("paths", {}).items():
+                if re.fullmatch(re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(template)),
+                                request.url.path):
+                    methods |= {m.upper() for m in ops}
+            headers["Allow"] = ", ".join(sorted(methods))
+        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        response = _answer(request, exc.status_code, detail, f"http_{exc.status_code}")
+        response.headers.update(headers)
+        return response
+
     @app.exception_handler(RecursionError)
     async def _recursion(request: Request, exc: RecursionError) -> JSONResponse:
         return _answer(request, 422, "input nested too deeply", "invalid")
@@ -121,6 +138,27 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
             swagger_favicon_url="/docs/static/favicon-32x32.png",
             swagger_ui_parameters={"validatorUrl": None})  # no request leaves the site
 
+    def openapi() -> dict:
+        """FastAPI's schema, with the 422 answers as they really are: ``{"detail": str}``."""
+        if app.openapi_schema is None:
+            from fastapi.openapi.utils import get_openapi
+
+            spec = get_openapi(title=app.title, version=app.version,
+                               description=app.description, routes=app.routes)
+            ref = "#/components/schemas/ErrorResponse"
+            for ops in spec.get("paths", {}).values():
+                for op in ops.values():
+                    r422 = op.get("responses", {}).get("422")
+                    if r422 is not None:
+                        r422["content"] = {"application/json": {"schema": {"$ref": ref}}}
+                        r422.setdefault("description", "invalid request; detail names it")
+            schemas = spec.get("components", {}).get("schemas", {})
+            for name in ("HTTPValidationError", "ValidationError"):
+                schemas.pop(name, None)
+            app.openapi_schema = spec
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 

@@ -123,3 +123,28 @@ def test_swagger_ui_is_served_without_a_cdn() -> None:
         assert js.status_code == 200 and len(js.content) > 100_000
         assert c.get("/docs/static/swagger-ui.css").status_code == 200
         assert c.get("/redoc").status_code == 404  # ReDoc would load from a CDN
+
+
+def test_openapi_says_what_the_service_answers() -> None:
+    """Every documented 422 is ``{"detail": str}`` (as answered), the refusals the
+    middleware gives are documented, the bodies have examples, and a 405 lists the methods
+    of every route on that path."""
+    with client() as c:
+        spec = c.get("/openapi.json").json()
+        assert "HTTPValidationError" not in spec["components"]["schemas"]
+        for path, ops in spec["paths"].items():
+            for method, op in ops.items():
+                r422 = op["responses"].get("422")
+                if r422:
+                    assert r422["content"]["application/json"]["schema"] == {
+                        "$ref": "#/components/schemas/ErrorResponse"}, (path, method)
+        detect = spec["paths"]["/detect"]["post"]
+        assert {"400", "401", "408", "413", "415", "422", "503"} <= set(detect["responses"])
+        put = spec["paths"]["/scenes/{scene_id}"]["put"]
+        assert {"400", "408", "409", "415", "503"} <= set(put["responses"])
+        assert put["requestBody"]["content"]["application/json"]["example"]["calibration"]
+        r = c.get("/scenes/bad id")
+        assert r.status_code == 422 and isinstance(r.json()["detail"], str)
+        r = c.request("PATCH", "/scenes/x")
+        assert r.status_code == 405
+        assert r.headers["allow"] == "DELETE, GET, PUT"
