@@ -39,11 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--schemathesis", default=str(Path(sys.executable).with_name("schemathesis")))
     args = ap.parse_args(argv)
 
+    import httpx
+
     from dchm.simulation import SceneConfig, write_scene
     from service.core.config import Settings
     from service.server import serve_in_thread
-
-    import httpx
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "site"

@@ -38,6 +38,8 @@ from dchm.datasets import Dataset, ground_truth_rows
 from dchm.evaluation import ModResult, evaluate_mod, write_points
 from dchm.imageio import DEPTH_PNG_SCALE, encode_image
 
+from .choices import DepthKind, Method
+
 __all__ = [
     "ReplayError",
     "ReplayOptions",
@@ -85,8 +87,8 @@ class ReplayOptions:
 
     split: Literal["train", "test", "all"] = "test"
     segmenter: Literal["background", "given"] = "background"
-    depth: Literal["onnx", "cardboard", "oracle"] | None = None
-    method: Literal["dchm", "footpoint"] = "dchm"
+    depth: DepthKind | None = None
+    method: Method = "dchm"
     background: BackgroundSource = "auto"
     scene_id: str | None = None
     config: dict[str, Any] = field(default_factory=dict)

@@ -77,9 +77,9 @@ def test_metrics_parse_and_count_routes_statuses_refusals_and_queue() -> None:
 
 
 def test_metrics_record_detection_stages(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from dchm.datasets import Dataset
     from dchm.imageio import encode_image
     from dchm.simulation import SceneConfig, write_scene
-    from dchm.datasets import Dataset
 
     write_scene(tmp_path / "s", SceneConfig(cameras=2, people=2, frames=1, width=160,
                                             height=90, seed=3))

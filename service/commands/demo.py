@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from service.choices import DEPTHS, METHODS
+
 HELP = ("end-to-end demo: make a small synthetic scene, start the service on a free loopback "
         "port, replay the scene through HTTP, print the metrics and where the pictures are")
 
@@ -19,9 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=360)
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--segmenter", choices=["background", "given"], default="background")
-    p.add_argument("--depth", choices=["onnx", "cardboard", "oracle"], default=None,
+    p.add_argument("--depth", choices=DEPTHS, default=None,
                    help="default: the shipped ONNX model if any, else cardboard")
-    p.add_argument("--method", choices=["dchm", "footpoint"], default="dchm")
+    p.add_argument("--method", choices=METHODS, default="dchm")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from service.choices import DEPTHS, METHODS
+
 HELP = ("post each frame set of a dataset split to the service (or run it in process with "
         "--local), write predictions 'frame x y' (m) and print MODA/MODP/precision/recall")
 
@@ -22,10 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="annotation file k+offset belongs with image k (MultiviewX sample: 1)")
     p.add_argument("--segmenter", choices=["background", "given"], default="background",
                    help="'given' sends the dataset's masks/ (synthetic scenes)")
-    p.add_argument("--depth", choices=["onnx", "cardboard", "oracle"], default=None,
+    p.add_argument("--depth", choices=DEPTHS, default=None,
                    help="default: the service's (onnx when a model is loaded, else cardboard); "
                         "'oracle' sends the dataset's depth/")
-    p.add_argument("--method", choices=["dchm", "footpoint"], default="dchm")
+    p.add_argument("--method", choices=METHODS, default="dchm")
     p.add_argument("--background", choices=["auto", "dataset", "median", "online"],
                    default="auto", help="background frames to register: the dataset's "
                    "background/ folder, a per-camera median of its frames, none (online), or "

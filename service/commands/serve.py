@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from service.choices import DEPTHS, SEGMENTERS
+
 HELP = "run the detection service (FastAPI + uvicorn): GET /health, PUT /scenes/{id}, POST /detect"
 
 
@@ -24,9 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="requests that may wait for a worker before 503 (default 4)")
     p.add_argument("--max-request-mb", type=float, default=None,
                    help="largest request body, MiB (default 64); larger -> 413")
-    p.add_argument("--depth", choices=["onnx", "cardboard", "oracle"], default=None,
+    p.add_argument("--depth", choices=DEPTHS, default=None,
                    help="default depth provider of scenes that choose none")
-    p.add_argument("--segmenter", choices=["background", "given", "onnx"], default=None,
+    p.add_argument("--segmenter", choices=SEGMENTERS, default=None,
                    help="default segmenter of scenes that choose none")
 
 

@@ -27,12 +27,12 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from dchm.models import SHIPPED_MODELS_DIR as MODELS_DIR
 
+from ..choices import DepthKind, Method, Segmenter
+
 __all__ = ["Settings", "find_shipped_model", "MODELS_DIR"]
 
 log = logging.getLogger(__name__)
 
-SegmenterKind = Literal["background", "given", "onnx"]
-DepthKind = Literal["onnx", "cardboard", "oracle"]
 
 
 def find_shipped_model(models_dir: Path = MODELS_DIR) -> Path | None:
@@ -65,8 +65,8 @@ class Settings(BaseSettings):
     #: Depth provider for scenes that do not choose one; ``onnx`` falls back to
     #: ``cardboard`` when no model is loaded (``/health`` says so).
     depth_default: DepthKind = "onnx"
-    segmenter_default: SegmenterKind = "background"
-    method_default: Literal["dchm", "footpoint"] = "dchm"
+    segmenter_default: Segmenter = "background"
+    method_default: Method = "dchm"
     #: Largest accepted request body, bytes (default 64 MiB); larger -> 413.
     max_request_bytes: int = Field(64 * 1024 * 1024, ge=1)
     #: Largest non-file form field (e.g. a calibration sent as text), bytes.
