@@ -141,7 +141,12 @@ class RequestLimitsMiddleware:
         replay = receive
         if method in ("POST", "PUT", "PATCH"):
             admission = runtime.admission
-            admission.reading_enter()
+            if not admission.reading_enter(settings.max_reading):
+                retry = str(settings.retry_after_s)
+                await self._json(send, 503, f"busy: {settings.max_reading} request bodies "
+                                 "being read (setting max_reading); retry later", "busy_reading",
+                                 [(b"retry-after", retry.encode())])
+                return
             try:
                 with anyio.fail_after(settings.body_timeout_s):
                     body = await self._read_body(receive, limit)

@@ -101,10 +101,15 @@ class Admission:
                 raise RuntimeError("admission: leave() without try_enter()")
             self._in_flight -= 1
 
-    def reading_enter(self) -> None:
-        """A request body is being read (before admission; no slot held)."""
+    def reading_enter(self, limit: int | None = None) -> bool:
+        """A request body starts being read (before admission; no slot held). ``False``
+        (and nothing counted) when ``limit`` bodies are already being read."""
         with self._lock:
+            if limit is not None and self._reading >= limit:
+                self._refused += 1
+                return False
             self._reading += 1
+            return True
 
     def reading_leave(self) -> None:
         with self._lock:

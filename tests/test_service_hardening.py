@@ -147,6 +147,20 @@ def test_slow_bodies_hold_no_slot_and_time_out(scene: Dataset) -> None:
                 s.close()
 
 
+def test_bodies_read_at_once_are_bounded() -> None:
+    with client(max_reading=2) as c:
+        rt = c.app.state.runtime
+        assert rt.admission.reading_enter() and rt.admission.reading_enter()
+        try:
+            r = c.put("/scenes/x", json={})
+            assert r.status_code == 503 and "max_reading" in detail(r)
+            assert c.get("/health").status_code == 200  # no body: not limited
+        finally:
+            rt.admission.reading_leave()
+            rt.admission.reading_leave()
+        assert c.put("/scenes/x", json={}).status_code == 422
+
+
 def test_ready_is_503_when_every_slot_is_taken() -> None:
     with client(workers=1, max_queue=0) as c:
         rt = c.app.state.runtime

@@ -92,6 +92,9 @@ class Settings(BaseSettings):
     #: Seconds a request body may take to arrive (whole); slower -> 408. Bodies are read
     #: before a detection slot is taken.
     body_timeout_s: float = Field(30.0, gt=0, le=3600)
+    #: Request bodies read at the same time (before admission); more -> 503. Bounds the
+    #: memory that many slow uploads can hold (each up to ``max_request_bytes``).
+    max_reading: int = Field(32, ge=1, le=4096)
     #: Most pixels of one image (camera view, background, mask, depth map; W x H), checked
     #: from the header before decoding; also the largest calibrated camera.
     max_image_pixels: int = Field(4096 * 3072, ge=1)
