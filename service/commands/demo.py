@@ -31,6 +31,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not getattr(args, "verbose", False):  # one line per request is noise here
         logging.getLogger("httpx").setLevel(logging.WARNING)
+        logging.getLogger("dchm.access").setLevel(logging.WARNING)  # the in-process server's
     import time
     from pathlib import Path
 
