@@ -1,0 +1,159 @@
+"""Track metrics (MOTA, IDF1, ID switches; py-motmetrics) of the ground-plane tracker.
+
+    python bench/tracking_bench.py [--frames 40] [--people 12] [--seed 20261215]
+                                   [--terrace ../shared/data/terrace-dev] [--terrace-frames N]
+                                   [--threshold 1.0] [--skip-synthetic] [--skip-terrace]
+
+Two sites, each run through the detector with its defaults (the service's replay path,
+``service.replay.LocalBackend``, the shipped ONNX model when there is one, background
+segmentation from the dataset's background/ folder or a per-camera median of its frames),
+then :class:`dchm.tracking.Tracker` with its default :class:`~dchm.tracking.TrackerConfig`:
+
+* a synthetic scene (4 cameras; the generator knows every identity: ``personID``);
+* ``../shared/data/terrace-dev`` (real footage, 4 cameras, annotations carry ``personID``),
+  skipped with a message when the folder is absent.
+
+Rows per site: the tracker on the detector's output (bridging on, the default, and off),
+and the tracker on the ground-truth positions (the tracker alone, no detector errors).
+A hypothesis matches a person within ``--threshold`` metres (default 1.0 m, the usual
+ground-plane tracking threshold; MOD detection metrics use 0.5 m, also printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from dchm.datasets import Dataset  # noqa: E402
+from dchm.tracking import TrackerConfig, TrackUpdate, track_sequence  # noqa: E402
+
+log = logging.getLogger("bench.tracking")
+TERRACE = REPO.parent / "shared" / "data" / "terrace-dev"
+METRICS = ["mota", "motp", "idf1", "num_switches", "precision", "recall", "mostly_tracked",
+           "mostly_lost", "num_unique_objects"]
+
+
+def mot_summary(ds: Dataset, frames: list[int], ups: list[TrackUpdate],
+                threshold: float) -> dict[str, float]:
+    """motmetrics over ``frames``: GT = the dataset's annotated people (personID) and
+    hypotheses = the tracker's reported (confirmed, bridged included) tracks."""
+    import motmetrics as mm
+
+    acc = mm.MOTAccumulator(auto_id=True)
+    for f, up in zip(frames, ups, strict=True):
+        gt = ds.ground_truth(f)
+        hyp = np.array([[t.x, t.y] for t in up.tracks]).reshape(-1, 2)
+        d = mm.distances.norm2squared_matrix(gt.positions, hyp, max_d2=threshold ** 2)
+        acc.update(gt.person_ids.tolist(), [t.id for t in up.tracks], np.sqrt(d))
+    s = mm.metrics.create().compute(acc, metrics=METRICS, name="run")
+    return {k: float(s[k].iloc[0]) for k in METRICS}
+
+
+def detect_frames(ds: Dataset, frames: list[int], scene_id: str) -> tuple[list[np.ndarray],
+                                                                          float]:
+    """The detector's defaults through the replay path; per frame (N, 2) positions."""
+    from service.core.config import find_shipped_model
+    from service.replay import LocalBackend, ReplayOptions, replay
+    from service.runtime import load_model
+
+    path = find_shipped_model()
+    model = load_model(path) if path is not None else None
+    everything = ds.split("all")
+    # Replay the prefix of the dataset's frames that holds the wanted ones.
+    opts = ReplayOptions(split="all", scene_id=scene_id, progress=False,
+                         max_frames=everything.index(frames[-1]) + 1)
+    t0 = time.perf_counter()
+    res = replay(ds, LocalBackend(model), opts)
+    secs = time.perf_counter() - t0
+    pred = res.predictions
+    if res.failed:
+        log.warning("%d frames failed: %s", len(res.failed), res.failed[:3])
+    if res.metrics is not None:
+        print(f"  detector ({'ONNX ' + model.name if model else 'cardboard'} depth): "
+              f"{res.metrics.summary()}")
+    return [pred[pred[:, 0] == f, 1:3] for f in frames], secs
+
+
+def run_site(name: str, ds: Dataset, frames: list[int], times: list[float],
+             threshold: float) -> None:
+    print(f"\n## {name}: {len(frames)} frame sets, cameras {ds.calibration.names}")
+    dets, secs = detect_frames(ds, frames, scene_id=name)
+    print(f"  detection: {secs:.1f} s for {len(frames)} frame sets")
+    gts = [ds.ground_truth(f).positions for f in frames]
+    rows = [
+        ("tracker on detections (defaults: bridge 2)", dets, TrackerConfig()),
+        ("tracker on detections, no bridging", dets, TrackerConfig(bridge=0)),
+        ("tracker on GT positions (tracker alone)", gts, TrackerConfig()),
+    ]
+    print(f"  defaults: {TrackerConfig().to_dict()}")
+    header = (f"  | run | thr | MOTA | IDF1 | ID sw | MOTP (m) | precision | recall | MT | ML "
+              f"| GT ids |")
+    print(header)
+    print("  |" + " --- |" * 11)
+    for label, pos, cfg in rows:
+        ups = track_sequence(pos, times, cfg)
+        for thr in sorted({threshold, 0.5}, reverse=True):
+            m = mot_summary(ds, frames, ups, thr)
+            print(f"  | {label} | {thr:.1f} m | {100 * m['mota']:.1f} | {100 * m['idf1']:.1f} "
+                  f"| {int(m['num_switches'])} | {m['motp']:.3f} | {100 * m['precision']:.1f} "
+                  f"| {100 * m['recall']:.1f} | {int(m['mostly_tracked'])} "
+                  f"| {int(m['mostly_lost'])} | {int(m['num_unique_objects'])} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=40, help="synthetic frame sets (0.5 s apart)")
+    ap.add_argument("--people", type=int, default=12)
+    ap.add_argument("--seed", type=int, default=20261215)
+    ap.add_argument("--size", default="480x270", help="synthetic image size WxH")
+    ap.add_argument("--terrace", default=str(TERRACE))
+    ap.add_argument("--terrace-frames", type=int, default=None,
+                    help="first N annotated frames of terrace-dev (default all)")
+    ap.add_argument("--threshold", type=float, default=1.0, help="match distance, metres")
+    ap.add_argument("--skip-synthetic", action="store_true")
+    ap.add_argument("--skip-terrace", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        import motmetrics  # noqa: F401
+    except ImportError:
+        raise SystemExit("tracking_bench: needs motmetrics (pip install -e '.[dev]')") from None
+
+    if not args.skip_synthetic:
+        from dchm.simulation import SceneConfig, write_scene
+
+        w, h = (int(v) for v in args.size.lower().split("x"))
+        cfg = SceneConfig(cameras=4, people=args.people, frames=args.frames, seed=args.seed,
+                          width=w, height=h)
+        with tempfile.TemporaryDirectory(prefix="dchm-trackbench-") as tmp:
+            write_scene(tmp, cfg)
+            ds = Dataset.open(tmp)
+            frames = ds.annotated_frames
+            times = [f * cfg.frame_interval for f in frames]
+            run_site(f"synthetic-{args.seed}", ds, frames, times, args.threshold)
+
+    if not args.skip_terrace:
+        root = Path(args.terrace)
+        if not root.is_dir():
+            print(f"\n## terrace-dev: skipped, {root} not found (shared data absent)")
+        else:
+            ds = Dataset.open(root)
+            frames = ds.annotated_frames
+            if args.terrace_frames:
+                frames = frames[: args.terrace_frames]
+            times = [f / 25.0 for f in frames]  # a 25 fps video, frames in steps of 5 or 10
+            run_site("terrace-dev", ds, frames, times, args.threshold)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

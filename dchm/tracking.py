@@ -1,0 +1,322 @@
+"""Tracking people on the ground plane: identities that persist across frame sets.
+
+A small multi-target tracker in numpy (plus SciPy's Hungarian solver, already a core
+dependency): each track is a constant-velocity Kalman filter on ``(x, y, vx, vy)`` in
+metres; every frame set, tracks are predicted to its time, detections are assigned to
+predictions by Hungarian matching on the Euclidean distance in metres, and pairs farther
+apart than :attr:`TrackerConfig.gate_m` are refused. Birth, death and bridging rules are
+the named fields of :class:`TrackerConfig`:
+
+* **birth**: an unmatched detection starts a *tentative* track; it is *confirmed* (and its
+  id reported) after ``min_hits`` hits in a row;
+* **death**: a track is dropped after ``max_missed`` frame sets in a row without a
+  detection (a tentative track at its first miss);
+* **bridging**: a confirmed track missed for at most ``bridge`` frame sets is reported at
+  its predicted position (``bridged=True``), so a person the detector loses for a moment
+  keeps being shown (and counted) where they must be.
+
+Quick use::
+
+    tracker = Tracker(TrackerConfig(gate_m=1.0))
+    for t, positions in frames:              # positions: (N, 2) metres
+        out = tracker.update(positions, t)   # out.ids: (N,) track id or -1 (tentative)
+        for tr in out.tracks: ...            # confirmed tracks this frame set, bridged too
+
+The tracker is deterministic and keeps no reference to its inputs. Time ``t`` is in
+seconds (any origin); without it, frame sets are ``TrackerConfig.default_dt`` apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+__all__ = ["TrackerConfig", "Track", "TrackedPoint", "TrackUpdate", "Tracker", "assign",
+           "track_sequence"]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracking rules and motion-model settings (units: metres, seconds).
+
+    gate_m: largest distance between a track's predicted position and a detection that
+        may be assigned to it.
+    min_hits: birth rule; hits in a row that confirm a tentative track (1 = at once).
+    max_missed: death rule; frame sets in a row without a detection after which a
+        confirmed track is dropped.
+    bridge: confirmed tracks missed for at most this many frame sets are still reported,
+        at their predicted position (0 = never).
+    accel_std: process noise, the standard deviation of the unmodelled acceleration,
+        m/s^2 (people walk at ~1.3 m/s and turn slowly).
+    meas_std: detection position noise, metres.
+    init_speed_std: velocity uncertainty of a new track, m/s.
+    max_speed: speeds above this are clipped (a bad match must not fling a track), m/s.
+    default_dt: seconds between frame sets when ``update`` gets no time.
+    """
+
+    gate_m: float = 1.0
+    min_hits: int = 2
+    max_missed: int = 4
+    bridge: int = 2
+    accel_std: float = 1.0
+    meas_std: float = 0.15
+    init_speed_std: float = 1.0
+    max_speed: float = 4.0
+    default_dt: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("gate_m", "accel_std", "meas_std", "init_speed_std", "max_speed",
+                     "default_dt"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"TrackerConfig.{name} must be a positive number, got {v!r}")
+        for name in ("min_hits", "max_missed"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.bridge, int) and 0 <= self.bridge):
+            raise ValueError(f"TrackerConfig.bridge must be an integer >= 0, got "
+                             f"{self.bridge!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> TrackerConfig:
+        """Overrides by field name; an unknown name raises ``ValueError`` naming it."""
+        d = dict(d or {})
+        known = {f.name for f in fields(cls)}
+        bad = sorted(set(d) - known)
+        if bad:
+            raise ValueError(f"unknown TrackerConfig fields {bad}; known: {sorted(known)}")
+        return replace(cls(), **d)
+
+
+@dataclass
+class Track:
+    """One tracked person.
+
+    id: the track id (from 1, never reused by one tracker). state: (4,) ``x, y, vx, vy``
+    (metres, m/s); cov: (4, 4) its covariance. hits: detections assigned so far;
+    streak: hits in a row; missed: frame sets in a row without one; confirmed: born
+    (``streak`` reached ``min_hits`` once). age: frame sets since birth.
+    """
+
+    id: int
+    state: np.ndarray
+    cov: np.ndarray
+    hits: int = 1
+    streak: int = 1
+    missed: int = 0
+    confirmed: bool = False
+    age: int = 1
+
+    @property
+    def position(self) -> tuple[float, float]:
+        return float(self.state[0]), float(self.state[1])
+
+    @property
+    def velocity(self) -> tuple[float, float]:
+        return float(self.state[2]), float(self.state[3])
+
+
+@dataclass(frozen=True)
+class TrackedPoint:
+    """A confirmed track as reported for one frame set.
+
+    id, x, y (metres), vx, vy (m/s); detection: the index of the detection assigned this
+    frame set, or -1 when ``bridged`` (reported at the predicted position).
+    """
+
+    id: int
+    x: float
+    y: float
+    vx: float
+    vy: float
+    detection: int
+    bridged: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "x": round(self.x, 4), "y": round(self.y, 4),
+                "vx": round(self.vx, 4), "vy": round(self.vy, 4),
+                "detection": self.detection, "bridged": self.bridged}
+
+
+@dataclass(frozen=True)
+class TrackUpdate:
+    """What one :meth:`Tracker.update` says.
+
+    ids: (N,) int64, per input detection, its confirmed track id or -1 (tentative track,
+    not yet born). tracks: the confirmed tracks reported this frame set (assigned ones and
+    bridged ones), ordered by id.
+    """
+
+    ids: np.ndarray
+    tracks: list[TrackedPoint] = field(default_factory=list)
+
+
+def assign(cost: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian assignment of rows to columns with a gate.
+
+    cost: (T, D) distances (metres). Returns ``(rows, cols)`` int arrays of the pairs with
+    ``cost <= gate``, minimising the total cost among gated pairs (pairs over the gate are
+    made unattractive before solving, so they never displace a gated pair).
+    """
+    cost = np.asarray(cost, np.float64)
+    if cost.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    big = gate * 1e3 + float(np.nanmax(np.where(np.isfinite(cost), cost, 0.0))) + 1.0
+    c = np.where(np.isfinite(cost) & (cost <= gate), cost, big)
+    r, k = linear_sum_assignment(c)
+    ok = c[r, k] <= gate
+    return r[ok].astype(np.int64), k[ok].astype(np.int64)
+
+
+class Tracker:
+    """Constant-velocity, Hungarian-gated ground-plane tracker (see the module notes).
+
+    Parameters
+    ----------
+    config: the rules (:class:`TrackerConfig`; default settings when ``None``).
+
+    Attributes
+    ----------
+    tracks: the live tracks (tentative and confirmed).
+    frame_sets: updates so far.
+    """
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config or TrackerConfig()
+        self.tracks: list[Track] = []
+        self.frame_sets = 0
+        self._next_id = 1
+        self._t: float | None = None
+
+    def reset(self) -> None:
+        """Forget every track (ids keep counting up)."""
+        self.tracks = []
+        self._t = None
+
+    # -- the motion model --------------------------------------------------------------
+    def _predict(self, dt: float) -> None:
+        c = self.config
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        # Piecewise-constant white acceleration, per axis.
+        q1 = c.accel_std ** 2 * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+        q = np.zeros((4, 4))
+        q[np.ix_([0, 2], [0, 2])] = q1
+        q[np.ix_([1, 3], [1, 3])] = q1
+        for tr in self.tracks:
+            tr.state = f @ tr.state
+            tr.cov = f @ tr.cov @ f.T + q
+
+    def _correct(self, tr: Track, z: np.ndarray) -> None:
+        h = np.zeros((2, 4))
+        h[0, 0] = h[1, 1] = 1.0
+        r = np.eye(2) * self.config.meas_std ** 2
+        s = h @ tr.cov @ h.T + r
+        k = tr.cov @ h.T @ np.linalg.inv(s)
+        tr.state = tr.state + k @ (z - h @ tr.state)
+        tr.cov = (np.eye(4) - k @ h) @ tr.cov
+        speed = float(np.hypot(tr.state[2], tr.state[3]))
+        if speed > self.config.max_speed:
+            tr.state[2:] *= self.config.max_speed / speed
+
+    def _new_track(self, z: np.ndarray) -> Track:
+        c = self.config
+        cov = np.diag([c.meas_std ** 2, c.meas_std ** 2,
+                       c.init_speed_std ** 2, c.init_speed_std ** 2])
+        tr = Track(self._next_id, np.array([z[0], z[1], 0.0, 0.0]), cov)
+        self._next_id += 1
+        if c.min_hits <= 1:
+            tr.confirmed = True
+        return tr
+
+    # -- one frame set -----------------------------------------------------------------
+    def update(self, positions: np.ndarray, t: float | None = None) -> TrackUpdate:
+        """Advance to time ``t`` (seconds) and take this frame set's detections.
+
+        positions: (N, 2) ground positions, metres (N may be 0). t: the frame set's time;
+        ``None`` = ``default_dt`` after the previous one. A time that goes backwards (a
+        restarted stream) resets the tracker.
+
+        Returns a :class:`TrackUpdate`: per detection its confirmed track id (or -1), and
+        the confirmed tracks reported for this frame set.
+        """
+        c = self.config
+        z = np.asarray(positions, np.float64).reshape(-1, 2)
+        if t is None:
+            t = (self._t + c.default_dt) if self._t is not None else 0.0
+        t = float(t)
+        if self._t is not None and t < self._t:
+            self.reset()
+        dt = c.default_dt if self._t is None else max(t - self._t, 1e-6)
+        self._t = t
+        self.frame_sets += 1
+        if self.tracks:
+            self._predict(dt)
+        pred = np.array([tr.state[:2] for tr in self.tracks]).reshape(-1, 2)
+        cost = np.linalg.norm(pred[:, None, :] - z[None, :, :], axis=2)
+        rows, cols = assign(cost, c.gate_m)
+        det_track = np.full(len(z), -1, np.int64)
+        matched_tracks = set(rows.tolist())
+        for r, k in zip(rows, cols, strict=True):
+            tr = self.tracks[r]
+            self._correct(tr, z[k])
+            tr.hits += 1
+            tr.streak += 1
+            tr.missed = 0
+            tr.age += 1
+            if not tr.confirmed and tr.streak >= c.min_hits:
+                tr.confirmed = True
+            det_track[k] = r
+        survivors: list[Track] = []
+        for i, tr in enumerate(self.tracks):
+            if i in matched_tracks:
+                survivors.append(tr)
+                continue
+            tr.missed += 1
+            tr.streak = 0
+            tr.age += 1
+            if tr.confirmed and tr.missed < c.max_missed:
+                survivors.append(tr)
+        index_of = {id(tr): i for i, tr in enumerate(self.tracks)}
+        new_tracks = []
+        for k in np.flatnonzero(det_track < 0):
+            tr = self._new_track(z[k])
+            new_tracks.append((k, tr))
+        ids = np.full(len(z), -1, np.int64)
+        reported: list[TrackedPoint] = []
+        for k in range(len(z)):
+            r = det_track[k]
+            if r >= 0:
+                tr = self.tracks[r]
+                if tr.confirmed:
+                    ids[k] = tr.id
+                    reported.append(TrackedPoint(tr.id, *tr.position, *tr.velocity, int(k),
+                                                 False))
+        for k, tr in new_tracks:
+            if tr.confirmed:
+                ids[k] = tr.id
+                reported.append(TrackedPoint(tr.id, *tr.position, 0.0, 0.0, int(k), False))
+        for tr in survivors:
+            if index_of[id(tr)] not in matched_tracks and tr.confirmed and \
+                    tr.missed <= c.bridge:
+                reported.append(TrackedPoint(tr.id, *tr.position, *tr.velocity, -1, True))
+        self.tracks = survivors + [tr for _, tr in new_tracks]
+        reported.sort(key=lambda p: p.id)
+        return TrackUpdate(ids, reported)
+
+
+def track_sequence(frames: list[np.ndarray], times: list[float] | None = None,
+                   config: TrackerConfig | None = None) -> list[TrackUpdate]:
+    """Track a whole sequence: ``frames[i]`` (N_i, 2) metres at ``times[i]`` seconds."""
+    tracker = Tracker(config)
+    ts: list[float | None] = list(times) if times is not None else [None] * len(frames)
+    if len(ts) != len(frames):
+        raise ValueError(f"track_sequence: {len(frames)} frames but {len(ts)} times")
+    return [tracker.update(p, t) for p, t in zip(frames, ts, strict=True)]

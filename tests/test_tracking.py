@@ -1,0 +1,120 @@
+"""Ground-plane tracker: identities, birth / death / bridging rules, gating, metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dchm.tracking import Tracker, TrackerConfig, assign, track_sequence
+
+
+def _walkers(frames: int, dt: float = 0.5) -> list[np.ndarray]:
+    """Two people crossing diagonally (they pass 0.8 m apart at frame ~10)."""
+    t = np.arange(frames) * dt
+    a = np.stack([0.0 + 1.2 * t, 0.0 + 1.2 * t], 1)
+    b = np.stack([12.0 - 1.2 * t, 0.8 + 1.2 * t], 1)
+    return [np.stack([a[i], b[i]]) for i in range(frames)]
+
+
+def test_identities_persist_through_a_crossing_with_noise():
+    rng = np.random.default_rng(0)
+    frames = [p + rng.normal(0, 0.05, p.shape) for p in _walkers(20)]
+    # Shuffle the detection order each frame: ids must follow people, not indices.
+    order = [rng.permutation(2) for _ in frames]
+    ups = track_sequence([f[o] for f, o in zip(frames, order, strict=True)],
+                         times=[0.5 * i for i in range(20)])
+    ids = np.array([u.ids[np.argsort(o)] for u, o in zip(ups, order, strict=True)])
+    assert (ids[0] == -1).all()  # min_hits = 2: not born yet
+    assert ids[1, 0] != ids[1, 1] and (ids[1] > 0).all()
+    assert (ids[1:] == ids[1]).all()  # the same id for each person throughout
+
+
+def test_birth_needs_min_hits_in_a_row():
+    tr = Tracker(TrackerConfig(min_hits=3))
+    p = np.array([[1.0, 1.0]])
+    got = [tr.update(p + [[0.1 * i, 0]]).ids[0] for i in range(4)]
+    assert got[:2] == [-1, -1] and got[2] > 0 and got[3] == got[2]
+    # A lone detection that is never seen again is never reported.
+    tr2 = Tracker(TrackerConfig(min_hits=2))
+    assert tr2.update(np.array([[5.0, 5.0]])).tracks == []
+    assert tr2.update(np.zeros((0, 2))).tracks == [] and tr2.tracks == []
+
+
+def test_death_after_max_missed_and_new_id_after():
+    cfg = TrackerConfig(min_hits=1, max_missed=3, bridge=0)
+    tr = Tracker(cfg)
+    first = tr.update(np.array([[2.0, 2.0]])).ids[0]
+    for _ in range(2):
+        assert tr.update(np.zeros((0, 2))).tracks == []  # missed, not bridged
+    assert len(tr.tracks) == 1
+    tr.update(np.zeros((0, 2)))  # third miss: dropped
+    assert tr.tracks == []
+    again = tr.update(np.array([[2.0, 2.0]])).ids[0]
+    assert again > 0 and again != first
+
+
+def test_bridging_reports_the_predicted_position_and_keeps_the_id():
+    cfg = TrackerConfig(min_hits=1, bridge=2, max_missed=4)
+    tr = Tracker(cfg)
+    v = np.array([1.0, 0.0])  # 1 m/s along x, frames 0.5 s apart
+    ids = []
+    for i in range(6):
+        ids.append(tr.update(np.array([[0.5 * i, 3.0]]), t=0.5 * i).ids[0])
+    miss = tr.update(np.zeros((0, 2)), t=3.0)
+    assert len(miss.tracks) == 1 and miss.tracks[0].bridged
+    assert miss.tracks[0].detection == -1 and miss.tracks[0].id == ids[0]
+    assert miss.tracks[0].x == pytest.approx(3.0, abs=0.15)  # where the person must be
+    assert miss.tracks[0].vx == pytest.approx(v[0], abs=0.15)
+    back = tr.update(np.array([[3.5, 3.0]]), t=3.5)
+    assert back.ids[0] == ids[0] and not back.tracks[0].bridged
+    # Beyond `bridge` misses the track is kept (until max_missed) but no longer reported.
+    for k in range(3):
+        out = tr.update(np.zeros((0, 2)), t=4.0 + 0.5 * k)
+        assert (len(out.tracks) == 1) == (k < 2)
+
+
+def test_gate_in_metres_refuses_far_detections():
+    tr = Tracker(TrackerConfig(min_hits=1, gate_m=0.5))
+    a = tr.update(np.array([[0.0, 0.0]]), t=0.0).ids[0]
+    b = tr.update(np.array([[0.0, 0.8]]), t=0.5).ids[0]  # 0.8 m away: a new person
+    assert a > 0 and b > 0 and a != b
+
+
+def test_assign_never_lets_an_over_gate_pair_displace_a_gated_one():
+    cost = np.array([[0.1, 5.0], [0.2, 9.0]])
+    r, c = assign(cost, gate=1.0)
+    assert list(zip(r.tolist(), c.tolist(), strict=True)) == [(0, 0)]
+    r, c = assign(np.zeros((0, 3)), gate=1.0)
+    assert r.size == 0 and c.size == 0
+
+
+def test_time_going_backwards_resets():
+    tr = Tracker(TrackerConfig(min_hits=1))
+    tr.update(np.array([[1.0, 1.0]]), t=10.0)
+    out = tr.update(np.array([[1.0, 1.0]]), t=0.0)
+    assert len(tr.tracks) == 1 and out.ids[0] == 2
+
+
+def test_config_names_bad_fields():
+    with pytest.raises(ValueError, match="gate_m"):
+        TrackerConfig(gate_m=0)
+    with pytest.raises(ValueError, match="min_hits"):
+        TrackerConfig(min_hits=0)
+    with pytest.raises(ValueError, match="unknown TrackerConfig fields"):
+        TrackerConfig.from_dict({"gate": 1.0})
+    assert TrackerConfig.from_dict({"bridge": 0}).bridge == 0
+
+
+def test_motmetrics_scores_a_clean_sequence_perfectly():
+    mm = pytest.importorskip("motmetrics", reason="motmetrics not installed (dev extra)")
+    frames = _walkers(12)
+    ups = track_sequence(frames, config=TrackerConfig(min_hits=1))
+    acc = mm.MOTAccumulator(auto_id=True)
+    for p, u in zip(frames, ups, strict=True):
+        hyp = np.array([[t.x, t.y] for t in u.tracks]).reshape(-1, 2)
+        d = mm.distances.norm2squared_matrix(p, hyp, max_d2=1.0)
+        acc.update([1, 2], [t.id for t in u.tracks], d)
+    s = mm.metrics.create().compute(acc, metrics=["mota", "idf1", "num_switches"])
+    assert s["mota"].iloc[0] == pytest.approx(1.0)
+    assert s["idf1"].iloc[0] == pytest.approx(1.0)
+    assert s["num_switches"].iloc[0] == 0
