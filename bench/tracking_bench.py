@@ -95,8 +95,8 @@ def run_site(name: str, ds: Dataset, frames: list[int], times: list[float],
         ("tracker on GT positions (tracker alone)", gts, TrackerConfig()),
     ]
     print(f"  defaults: {TrackerConfig().to_dict()}")
-    header = (f"  | run | thr | MOTA | IDF1 | ID sw | MOTP (m) | precision | recall | MT | ML "
-              f"| GT ids |")
+    header = ("  | run | thr | MOTA | IDF1 | ID sw | MOTP (m) | precision | recall | MT | ML "
+              "| GT ids |")
     print(header)
     print("  |" + " --- |" * 11)
     for label, pos, cfg in rows:
