@@ -11,7 +11,9 @@ then :class:`dchm.tracking.Tracker` with its default :class:`~dchm.tracking.Trac
 
 * a synthetic scene (4 cameras; the generator knows every identity: ``personID``);
 * ``../shared/data/terrace-dev`` (real footage, 4 cameras, annotations carry ``personID``),
-  skipped with a message when the folder is absent.
+  skipped with a message when the folder is absent. Its ``personID`` persists only over the
+  frames that are multiples of 25 (the bench prints the check): every annotated frame is
+  tracked, and those frames are scored.
 
 Rows per site: the tracker on the detector's output (bridging on, the default, and off),
 and the tracker on the ground-truth positions (the tracker alone, no detector errors).
@@ -83,8 +85,25 @@ def detect_frames(ds: Dataset, frames: list[int], scene_id: str) -> tuple[list[n
     return [pred[pred[:, 0] == f, 1:3] for f in frames], secs
 
 
+def id_jumps(ds: Dataset, frames: list[int], speed: float = 3.0) -> tuple[int, int]:
+    """(same-personID steps between consecutive ``frames``, how many of them imply a speed
+    above ``speed`` m/s at 25 fps): a check that the annotations' identities persist."""
+    steps = jumps = 0
+    for a, b in zip(frames, frames[1:], strict=False):
+        ga, gb = ds.ground_truth(a), ds.ground_truth(b)
+        where = {int(p): i for i, p in enumerate(gb.person_ids)}
+        for i, p in enumerate(ga.person_ids):
+            j = where.get(int(p))
+            if j is not None:
+                steps += 1
+                d = float(np.linalg.norm(ga.positions[i] - gb.positions[j]))
+                jumps += d > speed * (b - a) / 25.0 + 0.25  # + one grid cell
+    return steps, jumps
+
+
 def run_site(name: str, ds: Dataset, frames: list[int], times: list[float],
-             threshold: float) -> None:
+             threshold: float, score: list[int] | None = None) -> None:
+    """Track over ``frames``; score (motmetrics) on ``score`` (default all of them)."""
     print(f"\n## {name}: {len(frames)} frame sets, cameras {ds.calibration.names}")
     dets, secs = detect_frames(ds, frames, scene_id=name)
     print(f"  detection: {secs:.1f} s for {len(frames)} frame sets")
@@ -99,10 +118,13 @@ def run_site(name: str, ds: Dataset, frames: list[int], times: list[float],
               "| GT ids |")
     print(header)
     print("  |" + " --- |" * 11)
+    keep = [i for i, f in enumerate(frames) if score is None or f in set(score)]
+    if score is not None:
+        print(f"  scored on {len(keep)} of the {len(frames)} tracked frame sets")
     for label, pos, cfg in rows:
         ups = track_sequence(pos, times, cfg)
         for thr in sorted({threshold, 0.5}, reverse=True):
-            m = mot_summary(ds, frames, ups, thr)
+            m = mot_summary(ds, [frames[i] for i in keep], [ups[i] for i in keep], thr)
             print(f"  | {label} | {thr:.1f} m | {100 * m['mota']:.1f} | {100 * m['idf1']:.1f} "
                   f"| {int(m['num_switches'])} | {m['motp']:.3f} | {100 * m['precision']:.1f} "
                   f"| {100 * m['recall']:.1f} | {int(m['mostly_tracked'])} "
@@ -151,7 +173,15 @@ def main(argv: list[str] | None = None) -> int:
             if args.terrace_frames:
                 frames = frames[: args.terrace_frames]
             times = [f / 25.0 for f in frames]  # a 25 fps video, frames in steps of 5 or 10
-            run_site("terrace-dev", ds, frames, times, args.threshold)
+            # The personIDs of terrace-dev persist only across the frames that are multiples
+            # of 25 (1 s apart); the frames between carry ids that jump from person to
+            # person. Track every frame, score where the identities hold.
+            score = [f for f in frames if f % 25 == 0]
+            for label, sel in (("all annotated frames", frames), ("frames % 25 == 0", score)):
+                steps, jumps = id_jumps(ds, sel)
+                print(f"terrace-dev personID check, {label}: {jumps} of {steps} same-id steps "
+                      "imply > 3 m/s")
+            run_site("terrace-dev", ds, frames, times, args.threshold, score=score)
     return 0
 
 

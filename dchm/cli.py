@@ -20,6 +20,7 @@ COMMANDS: dict[str, str] = {
     "serve": "service.commands.serve",
     "replay": "service.commands.replay",
     "demo": "service.commands.demo",
+    "run": "service.commands.run",
     "train": "training.commands.train",
 }
 

@@ -14,8 +14,10 @@ from fastapi.responses import JSONResponse
 
 import dchm
 
-from .api.routes import detect, health, scenes
+from .api.routes import detect, health, scenes, streams, view
 from .core.config import Settings
+from .events import install as install_streams
+from .events import uninstall as uninstall_streams
 from .middleware import RequestLimitsMiddleware
 from .runtime import Runtime, ServiceInputError
 
@@ -29,7 +31,9 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.runtime = runtime or Runtime.start(settings)
+        install_streams(app, app.state.runtime)
         yield
+        uninstall_streams(app)
         app.state.runtime = None
 
     app = FastAPI(
@@ -40,6 +44,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
         lifespan=lifespan,
     )
     app.state.runtime = None
+    app.state.streams = None
 
     @app.exception_handler(ServiceInputError)
     async def _input_error(request: Request, exc: ServiceInputError) -> JSONResponse:
@@ -50,6 +55,8 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     app.include_router(health.router)
     app.include_router(scenes.router)
     app.include_router(detect.router)
+    app.include_router(streams.router)
+    app.include_router(view.router)
     return app
 
 

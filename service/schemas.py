@@ -52,6 +52,9 @@ class HealthResponse(BaseModel):
     scenes: int = Field(..., description="registered scenes")
     queue: QueueStatus
     uptime_s: float
+    streams: dict[str, Any] | None = Field(
+        None, description="running streams: {active, streams: {scene: {state, frame_sets, "
+        "skipped, cameras_down: {camera: state}, latency_ms}}}")
 
 
 class CameraSummary(BaseModel):
@@ -94,6 +97,10 @@ class DetectResponse(BaseModel):
     depth: str
     method: str
     cameras: list[str]
+    frame_set: str | None = Field(None, description="the request's 'frame_set' field, echoed")
+    timestamp: float | None = Field(
+        None, description="the request's 'timestamp' field (seconds), echoed; else the time "
+        "the service received the request (UNIX seconds)")
 
 
 class SceneList(BaseModel):

@@ -103,7 +103,13 @@ def test_openapi_lists_every_route_with_schemas(client: TestClient) -> None:
     paths = spec["paths"]
     expected = {("/health", "get"), ("/scenes/{scene_id}", "put"), ("/scenes/{scene_id}", "get"),
                 ("/scenes/{scene_id}", "delete"), ("/scenes", "get"), ("/detect", "post")}
-    assert {(p, m) for p, ops in paths.items() for m in ops} == expected
+    live = {("/scenes/{scene_id}/streams", m) for m in ("post", "get", "delete")}
+    pages = {("/scenes/{scene_id}/events", "get"), ("/scenes/{scene_id}/view", "get"),
+             ("/scenes/{scene_id}/streams/frames/{camera}.jpg", "get")}  # not JSON
+    assert {(p, m) for p, ops in paths.items() for m in ops} == expected | live | pages
+    for p, m in live:
+        ok = paths[p][m]["responses"]["201" if m == "post" else "200"]
+        assert "$ref" in ok["content"]["application/json"]["schema"], (p, m)
     for p, m in expected:
         ok = paths[p][m]["responses"]["200"]["content"]["application/json"]["schema"]
         assert "$ref" in ok, (p, m)

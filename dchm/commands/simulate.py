@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     real.add_argument("--low-cameras", action="store_true", help="cameras 1.8 to 2.2 m high")
     real.add_argument("--groups", action="store_true",
                       help="people walk in dense clusters of 2 to 5")
+    parser.add_argument("--video", action="store_true",
+                        help="also write one lossless video per camera, DIR/videos/C<k>.mkv "
+                             "(FFV1, 1 / frame-interval fps), for `dchm run --video`")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -59,4 +62,10 @@ def run(args: argparse.Namespace) -> int:
     summary = write_scene(args.out, config, overwrite=args.overwrite,
                           progress=not args.no_progress)
     print(summary.text())
+    if args.video:
+        from ..simulation import write_videos
+
+        paths = write_videos(args.out, fps=1.0 / config.frame_interval)
+        print("videos: " + " ".join(f"{k}={v}" for k, v in paths.items()))
     return 0
+

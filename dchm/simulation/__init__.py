@@ -13,6 +13,7 @@ folder layout.
 
 from .config import LAYOUTS, SceneConfig, SimulationError
 from .scene import GRID_CELL, Scene, SceneFrame, generate_scene, grid_shape
+from .video import VIDEO_DIR, write_videos
 from .writer import SceneSummary, annotations, coverage, write_scene
 
 __all__ = [
@@ -28,4 +29,6 @@ __all__ = [
     "annotations",
     "coverage",
     "write_scene",
+    "VIDEO_DIR",
+    "write_videos",
 ]

@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 #: Everything ``write_scene`` creates at the top of its folder (and, with ``overwrite``,
 #: the only entries it removes first).
 OUTPUT_ENTRIES = ("calibration.json", "positions.json", "scene.json", "gt.txt",
-                  "Image_subsets", "annotations_positions", "depth", "masks", "background")
+                  "Image_subsets", "annotations_positions", "depth", "masks", "background",
+                  "videos")
 _COVERAGE_STEP = 0.25  # metres between the ground samples of the coverage figure
 
 

@@ -19,6 +19,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request
 
 from ...detection import UnknownScene, detect_parts
+from ...events import pop_frame_set
 from ...forms import DEPTHS, METHODS, SEGMENTERS
 from ...schemas import Detection, DetectResponse, ErrorResponse
 from ..deps import RuntimeDep, read_parts
@@ -73,7 +74,9 @@ _DETECT_BODY: dict[str, Any] = {
 )
 async def detect(request: Request, runtime: RuntimeDep) -> DetectResponse:
     t0 = time.perf_counter()
+    received = time.time()
     parts = await read_parts(request, runtime.settings)
+    frame_set, timestamp = pop_frame_set(parts, received)
     parse_ms = (time.perf_counter() - t0) * 1000.0
     try:
         result, queue_ms = await runtime.admission.run(detect_parts, runtime, parts)
@@ -86,4 +89,4 @@ async def detect(request: Request, runtime: RuntimeDep) -> DetectResponse:
                     for x, y, c, v in result.detections],
         timings_ms=timings, scene=result.scene, model=result.model,
         segmenter=result.segmenter, depth=result.depth, method=result.method,
-        cameras=result.cameras)
+        cameras=result.cameras, frame_set=frame_set, timestamp=timestamp)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 
 import dchm
 
@@ -15,7 +15,7 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/health", response_model=HealthResponse, summary="Liveness and loaded models")
-def health(runtime: RuntimeDep) -> HealthResponse:
+def health(runtime: RuntimeDep, request: Request) -> HealthResponse:
     m = runtime.model
     note = runtime.model_error
     if m is None and note is None:
@@ -30,4 +30,6 @@ def health(runtime: RuntimeDep) -> HealthResponse:
         scenes=len(runtime.store),
         queue=QueueStatus(**runtime.admission.snapshot()),
         uptime_s=round(time.time() - runtime.started, 3),
+        streams=streams.summary() if (streams := getattr(request.app.state, "streams",
+                                                         None)) else None,
     )

@@ -1,0 +1,125 @@
+"""Answers as a stream: a small publish / subscribe bus and the stream machinery's hook-up.
+
+:class:`EventBus` takes each stream answer (:mod:`service.streams`, a plain dict) from
+whatever thread produced it and hands it to every subscriber of that scene, each an
+``asyncio.Queue`` on the event loop that serves it. A subscriber that reads too slowly
+loses its oldest undelivered answers, never the newest (``queue_size`` per subscriber),
+so a stuck client costs bounded memory and cannot slow the stream down.
+
+:func:`install` (called from the app's lifespan) puts a
+:class:`~service.streams.StreamManager` on ``app.state.streams`` and a bus on
+``app.state.events``; :func:`uninstall` stops every stream.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+__all__ = ["EventBus", "format_sse", "install", "uninstall", "pop_frame_set"]
+
+
+class EventBus:
+    """Per-scene fan-out of stream answers to asyncio subscribers (thread-safe publish)."""
+
+    def __init__(self, queue_size: int = 32) -> None:
+        self.queue_size = int(queue_size)
+        self._subs: list[tuple[str, asyncio.AbstractEventLoop, asyncio.Queue]] = []
+        self._lock = threading.Lock()
+        self.last: dict[str, dict[str, Any]] = {}  # newest answer per scene
+        self.dropped = 0
+
+    def publish(self, event: dict[str, Any]) -> None:
+        """Hand ``event`` (with a ``scene`` key) to that scene's subscribers; any thread."""
+        scene = str(event.get("scene"))
+        if event.get("type") == "frameset":
+            self.last[scene] = event
+        with self._lock:
+            subs = [(loop, q) for s, loop, q in self._subs if s == scene]
+        for loop, q in subs:
+            try:
+                loop.call_soon_threadsafe(self._offer, q, event)
+            except RuntimeError:  # that loop is closed: the subscriber is gone
+                pass
+
+    def _offer(self, q: asyncio.Queue, event: dict[str, Any]) -> None:
+        if q.full():
+            q.get_nowait()
+            self.dropped += 1
+        q.put_nowait(event)
+
+    @asynccontextmanager
+    async def subscribe(self, scene: str) -> AsyncIterator[asyncio.Queue]:
+        """``async with bus.subscribe(scene) as q: ev = await q.get()``."""
+        q: asyncio.Queue = asyncio.Queue(self.queue_size)
+        entry = (scene, asyncio.get_running_loop(), q)
+        with self._lock:
+            self._subs.append(entry)
+        try:
+            yield q
+        finally:
+            with self._lock:
+                self._subs.remove(entry)
+
+    def subscribers(self, scene: str | None = None) -> int:
+        with self._lock:
+            return sum(1 for s, _, _ in self._subs if scene is None or s == scene)
+
+
+def format_sse(event: dict[str, Any]) -> str:
+    """One Server-Sent Events message: ``event:`` = the answer's type, ``id:`` = its frame
+    set id (so a client can tell where it is), ``data:`` = the JSON."""
+    lines = [f"event: {event.get('type', 'message')}"]
+    if event.get("frame_set") is not None:
+        lines.append(f"id: {event['frame_set']}")
+    lines.append("data: " + json.dumps(event, separators=(",", ":")))
+    return "\n".join(lines) + "\n\n"
+
+
+def pop_frame_set(parts: Any, received: float) -> tuple[str | None, float]:
+    """Take the optional ``frame_set`` and ``timestamp`` fields out of a ``POST /detect``
+    body (:class:`service.forms.Parts`): ``(frame_set, timestamp)`` to echo, the timestamp
+    defaulting to ``received`` (UNIX seconds). Raises ``ServiceInputError`` (422) for a
+    frame set id over 128 characters or a timestamp that is not a finite number."""
+    import math
+
+    from .runtime import ServiceInputError
+
+    fs, ts = parts.text("frame_set"), parts.text("timestamp")
+    for name in ("frame_set", "timestamp"):
+        parts.fields.pop(name, None)
+        parts.files.pop(name, None)
+    if fs is not None and len(fs) > 128:
+        raise ServiceInputError("field 'frame_set': at most 128 characters")
+    if ts is None:
+        return fs, round(received, 6)
+    try:
+        t = float(ts)
+    except ValueError:
+        t = math.nan
+    if not math.isfinite(t):
+        raise ServiceInputError(f"field 'timestamp': expected seconds as a number, got {ts!r}")
+    return fs, t
+
+
+def install(app: Any, runtime: Any) -> None:
+    """Attach a stream manager and an event bus to ``app.state`` (the lifespan's start)."""
+    from .streams import StreamManager
+
+    bus = EventBus()
+    manager = StreamManager(runtime)
+    manager.listeners.append(bus.publish)
+    app.state.events = bus
+    app.state.streams = manager
+
+
+def uninstall(app: Any) -> None:
+    """Stop every stream (the lifespan's end)."""
+    manager = getattr(app.state, "streams", None)
+    if manager is not None:
+        manager.stop_all()
+    app.state.streams = None
