@@ -422,7 +422,7 @@ class StreamSession:
     ----------
     frame_sets: processed sets; skipped: sets passed over; latencies_ms: the last 512
     frame-to-answer times; last_event: the newest answer; last_images: camera -> RGB of
-    the newest processed set (the live page's tiles).
+    the newest processed set (the live page's tiles); recent_images: the last 8 sets'.
     """
 
     LATENCY_WINDOW = 512
@@ -462,6 +462,9 @@ class StreamSession:
         self.latencies_ms: deque[float] = deque(maxlen=self.LATENCY_WINDOW)
         self.last_event: dict[str, Any] | None = None
         self.last_images: dict[str, np.ndarray] = {}
+        #: (frame set id, camera -> RGB) of the last few sets, so a page can fetch the
+        #: frames that belong to the answer it shows.
+        self.recent_images: deque[tuple[int, dict[str, np.ndarray]]] = deque(maxlen=8)
         self.started = time.time()
         self._halt = threading.Event()
         self._last_key: float | None = None
@@ -686,6 +689,7 @@ class StreamSession:
                     continue
                 event = self._event(fs, dets, timings)
                 self.last_images = {c: f.image for c, f in fs.frames.items()}
+                self.recent_images.append((event["frame_set"], self.last_images))
                 self.last_event = event
                 STREAM_STATS.answered(sid, event["timings_ms"]["latency"] / 1000.0,
                                       fs.skipped)

@@ -5,8 +5,9 @@
   201 with the stream status. File sources are names inside ``DCHM_STREAM_FILES_DIR``.
 * ``GET /scenes/{id}/streams``: the status (cameras' states, counts, latency).
 * ``DELETE /scenes/{id}/streams``: stops it; the final status.
-* ``GET /scenes/{id}/streams/frames/{camera}.jpg``: the newest processed frame of a camera
-  (the live page's tiles), at most 640 px wide.
+* ``GET /scenes/{id}/streams/frames/{camera}.jpg?fs=N``: a camera's frame of processed
+  frame set N (one of the last 8; else the newest), at most 640 px wide (the live page's
+  tiles).
 * ``GET /scenes/{id}/events``: Server-Sent Events, one ``frameset`` message per processed
   frame set (frame set id, timestamp, detections with track ids and their pixel positions
   per camera, tracks, per-stage timings, skipped count) and an ``end`` message when the
@@ -127,9 +128,19 @@ def stop_stream(scene_id: SceneId, request: Request) -> dict[str, Any]:
 
 @router.get("/{scene_id}/streams/frames/{camera}.jpg", responses=_ERRORS,
             response_class=Response, summary="The newest processed frame of one camera")
-def stream_frame(scene_id: SceneId, camera: str, request: Request) -> Response:
+def stream_frame(
+    scene_id: SceneId, camera: str, request: Request,
+    fs: Annotated[int | None, Query(description="that frame set's frame, if still kept "
+                                    "(the last 8); else the newest")] = None,
+) -> Response:
     session = _manager(request).get(scene_id)
-    img = session.last_images.get(camera) if session is not None else None
+    img = None
+    if session is not None:
+        images = session.last_images
+        for k, imgs in list(session.recent_images):
+            if k == fs:
+                images = imgs
+        img = images.get(camera)
     if img is None:
         raise HTTPException(404, f"no processed frame of camera {camera!r} in scene "
                                  f"{scene_id!r} yet")
