@@ -283,6 +283,7 @@ class CameraReader(threading.Thread):
         self._halt = threading.Event()
         self._index = 0
         self.fps = 0.0
+        self.last_used = -1  # index of the newest frame put in a frame set
 
     def stop(self) -> None:
         self._halt.set()
@@ -569,9 +570,12 @@ class StreamSession:
             f = chosen.get(r.camera)
             if f is None:
                 continue
-            n = self._drop(r, lambda g, f=f: g.t <= f.t and g is not f)
-            skipped = max(skipped, n)
+            self._drop(r, lambda g, f=f: g.t <= f.t and g is not f)
             r.buffer.remove(f)
+            # Frames of this camera between its last used one and this one, whether the
+            # full buffer dropped them or this choice passed them over.
+            skipped = max(skipped, f.index - r.last_used - 1)
+            r.last_used = f.index
         self._last_key = key
         self.cond.notify_all()  # blocking readers may go on
         missing = [c for c in self.scene.calibration.names if c not in chosen]
