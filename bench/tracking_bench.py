@@ -9,7 +9,10 @@ Two sites, each run through the detector with its defaults (the service's replay
 segmentation from the dataset's background/ folder or a per-camera median of its frames),
 then :class:`dchm.tracking.Tracker` with its default :class:`~dchm.tracking.TrackerConfig`:
 
-* a synthetic scene (4 cameras; the generator knows every identity: ``personID``);
+* a synthetic scene (4 cameras; the generator knows every identity: ``personID``), also
+  written as 4 lossless videos and streamed through ``dchm run`` (the stream path, with
+  its own tracker): the bench says whether every frame set's detections equal the
+  replay's, and prints the stream's track metrics;
 * ``../shared/data/terrace-dev`` (real footage, 4 cameras, annotations carry ``personID``),
   skipped with a message when the folder is absent. Its ``personID`` persists only over the
   frames that are multiples of 25 (the bench prints the check): every annotated frame is
@@ -102,25 +105,25 @@ def id_jumps(ds: Dataset, frames: list[int], speed: float = 3.0) -> tuple[int, i
 
 
 def run_site(name: str, ds: Dataset, frames: list[int], times: list[float],
-             threshold: float, score: list[int] | None = None) -> None:
+             threshold: float, score: list[int] | None = None) -> list[np.ndarray]:
     """Track over ``frames``; score (motmetrics) on ``score`` (default all of them)."""
     print(f"\n## {name}: {len(frames)} frame sets, cameras {ds.calibration.names}")
     dets, secs = detect_frames(ds, frames, scene_id=name)
     print(f"  detection: {secs:.1f} s for {len(frames)} frame sets")
     gts = [ds.ground_truth(f).positions for f in frames]
     rows = [
-        ("tracker on detections (defaults: bridge 2)", dets, TrackerConfig()),
+        ("tracker on detections (defaults)", dets, TrackerConfig()),
         ("tracker on detections, no bridging", dets, TrackerConfig(bridge=0)),
         ("tracker on GT positions (tracker alone)", gts, TrackerConfig()),
     ]
     print(f"  defaults: {TrackerConfig().to_dict()}")
+    keep = [i for i, f in enumerate(frames) if score is None or f in set(score)]
+    if score is not None:
+        print(f"  scored on {len(keep)} of the {len(frames)} tracked frame sets")
     header = ("  | run | thr | MOTA | IDF1 | ID sw | MOTP (m) | precision | recall | MT | ML "
               "| GT ids |")
     print(header)
     print("  |" + " --- |" * 11)
-    keep = [i for i, f in enumerate(frames) if score is None or f in set(score)]
-    if score is not None:
-        print(f"  scored on {len(keep)} of the {len(frames)} tracked frame sets")
     for label, pos, cfg in rows:
         ups = track_sequence(pos, times, cfg)
         for thr in sorted({threshold, 0.5}, reverse=True):
@@ -129,6 +132,45 @@ def run_site(name: str, ds: Dataset, frames: list[int], times: list[float],
                   f"| {int(m['num_switches'])} | {m['motp']:.3f} | {100 * m['precision']:.1f} "
                   f"| {100 * m['recall']:.1f} | {int(m['mostly_tracked'])} "
                   f"| {int(m['mostly_lost'])} | {int(m['num_unique_objects'])} |")
+    return dets
+
+
+def stream_site(ds: Dataset, frames: list[int], replay_dets: list[np.ndarray],
+                threshold: float, fps: float) -> None:
+    """The same site as lossless videos through ``dchm run`` (the stream path, its own
+    tracker): are the detections those of the replay, and what are its track metrics?"""
+    import json
+    from types import SimpleNamespace
+
+    from dchm.cli import main as dchm
+    from dchm.simulation import write_videos
+
+    videos = write_videos(ds.root, fps=fps)
+    events = ds.root / "events.jsonl"
+    argv = ["run", "--dataset", str(ds.root), "--events", str(events), "--no-progress"]
+    for cam, path in videos.items():
+        argv += ["--video", f"{cam}={path}"]
+    t0 = time.perf_counter()
+    rc = dchm(argv)
+    secs = time.perf_counter() - t0
+    evs = [json.loads(line) for line in events.read_text().splitlines()]
+    by_index = {e["index"]: e for e in evs}
+    same = rc == 0 and all(
+        f in by_index and np.allclose(
+            np.array([[d["x"], d["y"]] for d in by_index[f]["detections"]]).reshape(-1, 2),
+            replay_dets[i], atol=1e-4)
+        for i, f in enumerate(frames))
+    print(f"\n  dchm run over the 4 videos: {len(evs)} frame sets in {secs:.1f} s; detections "
+          f"equal to the replay's in every frame set: {same}")
+    ups = [SimpleNamespace(tracks=[SimpleNamespace(**t) for t in by_index[f]["tracks"]])
+           for f in frames]
+    for thr in sorted({threshold, 0.5}, reverse=True):
+        m = mot_summary(ds, frames, ups, thr)  # type: ignore[arg-type]
+        print(f"  | stream's own tracker (dchm run) | {thr:.1f} m | {100 * m['mota']:.1f} "
+              f"| {100 * m['idf1']:.1f} | {int(m['num_switches'])} | {m['motp']:.3f} "
+              f"| {100 * m['precision']:.1f} | {100 * m['recall']:.1f} "
+              f"| {int(m['mostly_tracked'])} | {int(m['mostly_lost'])} "
+              f"| {int(m['num_unique_objects'])} |")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threshold", type=float, default=1.0, help="match distance, metres")
     ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--skip-terrace", action="store_true")
+    ap.add_argument("--skip-stream", action="store_true",
+                    help="do not stream the synthetic site's videos through `dchm run`")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     try:
@@ -161,7 +205,9 @@ def main(argv: list[str] | None = None) -> int:
             ds = Dataset.open(tmp)
             frames = ds.annotated_frames
             times = [f * cfg.frame_interval for f in frames]
-            run_site(f"synthetic-{args.seed}", ds, frames, times, args.threshold)
+            dets = run_site(f"synthetic-{args.seed}", ds, frames, times, args.threshold)
+            if not args.skip_stream:
+                stream_site(ds, frames, dets, args.threshold, fps=1.0 / cfg.frame_interval)
 
     if not args.skip_terrace:
         root = Path(args.terrace)

@@ -55,13 +55,19 @@ class TrackerConfig:
     init_speed_std: velocity uncertainty of a new track, m/s.
     max_speed: speeds above this are clipped (a bad match must not fling a track), m/s.
     default_dt: seconds between frame sets when ``update`` gets no time.
+
+    The defaults were chosen on two synthetic sites (seeds 20261217 and 20261218, 4
+    cameras, 12 people, 40 frame sets 0.5 s apart, the detector's defaults) among gate
+    0.75 / 1.0 / 1.5 m, min_hits 1 / 2 / 3, max_missed 2 / 4 / 8, bridge 0 / 1 / 2 and
+    accel_std 0.5 / 1 / 2 m/s^2 (mean IDF1 + MOTA): 64.8 / 80.1 against 54.4 / 72.8 for
+    the first guess (1.0 m, 2, 4, 2, 1.0). ``bench/tracking_bench.py`` reports other sites.
     """
 
-    gate_m: float = 1.0
+    gate_m: float = 1.5
     min_hits: int = 2
-    max_missed: int = 4
-    bridge: int = 2
-    accel_std: float = 1.0
+    max_missed: int = 8
+    bridge: int = 1
+    accel_std: float = 2.0
     meas_std: float = 0.15
     init_speed_std: float = 1.0
     max_speed: float = 4.0
