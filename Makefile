@@ -4,7 +4,8 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: demo test lint bench-accuracy bench-latency bench-train bench-simulate clean
+.PHONY: demo test lint bench-accuracy bench-latency bench-train bench-simulate bench-tracking \
+        bench-stream clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -39,6 +40,12 @@ bench-train: $(VENV)/.stamp-all
 
 bench-simulate: $(VENV)/.stamp-all
 	$(PY) bench/bench_simulate.py
+
+bench-tracking: $(VENV)/.stamp-all
+	$(PY) bench/tracking_bench.py
+
+bench-stream: $(VENV)/.stamp-all
+	$(PY) bench/stream_latency.py
 
 clean:
 	rm -rf $(VENV) dchm-demo .pytest_cache
