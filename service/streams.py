@@ -131,31 +131,48 @@ class StreamOptions:
     tracker: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        def num(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and v == v
+
+        def count(v: Any, lo: int) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool) and v >= lo
+
         checks = [("sync", self.sync in ("auto", "index", "time")),
                   ("policy", self.policy in ("newest", "all")),
-                  ("tolerance_s", self.tolerance_s >= 0),
-                  ("buffer", isinstance(self.buffer, int) and 1 <= self.buffer <= 256),
-                  ("stall_s", self.stall_s > 0), ("reconnect_s", self.reconnect_s > 0),
-                  ("min_cameras", isinstance(self.min_cameras, int) and self.min_cameras >= 1),
-                  ("max_frame_sets", self.max_frame_sets is None or self.max_frame_sets >= 1)]
+                  ("tolerance_s", num(self.tolerance_s) and self.tolerance_s >= 0),
+                  ("buffer", count(self.buffer, 1) and self.buffer <= 256),
+                  ("stall_s", num(self.stall_s) and self.stall_s > 0),
+                  ("reconnect_s", num(self.reconnect_s) and self.reconnect_s > 0),
+                  ("min_cameras", count(self.min_cameras, 1)),
+                  ("max_frame_sets", self.max_frame_sets is None or
+                   count(self.max_frame_sets, 1)),
+                  ("realtime", self.realtime in (None, True, False)),
+                  ("loop", isinstance(self.loop, bool)),
+                  ("tracker", isinstance(self.tracker, Mapping))]
         bad = [name for name, ok in checks if not ok]
         if bad:
             raise StreamError(f"stream options: bad value for {bad}: "
                               f"{ {b: getattr(self, b) for b in bad} }")
         try:
-            TrackerConfig.from_dict(self.tracker)
+            TrackerConfig.from_dict(dict(self.tracker))
         except (TypeError, ValueError) as exc:
             raise StreamError(f"stream options: tracker: {exc}") from None
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | None) -> StreamOptions:
+        """Options by field name; raises :class:`StreamError` naming a bad one."""
+        if d is not None and not isinstance(d, Mapping):
+            raise StreamError(f"stream options: expected an object, got {type(d).__name__}")
         d = dict(d or {})
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise StreamError(f"stream options: unknown fields {unknown}; known: "
                               f"{sorted(known)}")
-        return cls(**d)
+        try:
+            return cls(**d)
+        except TypeError as exc:  # a value of the wrong type, e.g. "stall_s": "soon"
+            raise StreamError(f"stream options: {exc}") from None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -454,7 +471,7 @@ class StreamSession:
                                                       cal.camera(cam).height),
                               opener=opener, scene=scene.scene_id)
             for cam, src in self.sources.items()}
-        self.tracker = Tracker(TrackerConfig.from_dict(o.tracker))
+        self.tracker = Tracker(TrackerConfig.from_dict(dict(o.tracker)))
         self.listeners: list[Listener] = []
         self.state: Literal["starting", "running", "finished", "stopped", "failed"] = "starting"
         self.error: str | None = None

@@ -129,6 +129,10 @@ def test_resolve_sources_rules(tmp_path: Path) -> None:
                       StreamOptions(policy="all"))
     with pytest.raises(StreamError, match="unknown fields"):
         StreamOptions.from_dict({"polcy": "all"})
+    with pytest.raises(StreamError, match="stall_s"):
+        StreamOptions.from_dict({"stall_s": "soon"})
+    with pytest.raises(StreamError, match="expected an object"):
+        StreamOptions.from_dict(["newest"])  # type: ignore[arg-type]
 
 
 # -- fake cameras: stall, drop out, come back ---------------------------------------------------
