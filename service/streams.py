@@ -14,7 +14,9 @@ of :mod:`service.events`, the ``dchm run`` progress line).
 * ``time``: each frame is stamped with its arrival time; a set is, for the camera whose
   newest frame is the oldest, that frame plus every other camera's frame nearest to it
   in time, all within ``tolerance_s`` (default 0.1 s, below half the frame period of a
-  5 fps camera). ``auto`` = ``index`` when every source is a file, else ``time``.
+  5 fps camera). A live camera whose frame has not come yet is waited for up to
+  ``late_s`` (0.5 s), then the set goes on without it. ``auto`` = ``index`` when every
+  source is a file, else ``time``.
 
 **Backlog** (``StreamOptions.policy``): ``newest`` processes the newest complete set and
 counts the sets it passed over (``skipped``); each camera keeps at most ``buffer`` frames,
@@ -109,7 +111,9 @@ class StreamOptions:
     """How a stream session reads, groups and paces (see the module notes).
 
     sync: ``auto`` | ``index`` | ``time``. tolerance_s: ``time`` sync, largest spread of
-    one set's frame times, seconds. policy: ``newest`` | ``all``. buffer: frames kept per
+    one set's frame times, seconds. late_s: ``time`` sync, how long after the reference
+    frame came a set waits for a live camera whose frame has not come yet (network
+    delivery is bursty), seconds. policy: ``newest`` | ``all``. buffer: frames kept per
     camera. realtime: read video files at their frame rate (default: yes for ``newest``,
     no for ``all``); URLs come at their own pace. loop: start a file again at its end.
     stall_s: seconds without a frame after which a camera is ``stalled``. reconnect_s:
@@ -120,6 +124,7 @@ class StreamOptions:
 
     sync: Literal["auto", "index", "time"] = "auto"
     tolerance_s: float = 0.1
+    late_s: float = 0.5
     policy: Literal["newest", "all"] = "newest"
     buffer: int = 4
     realtime: bool | None = None
@@ -140,6 +145,7 @@ class StreamOptions:
         checks = [("sync", self.sync in ("auto", "index", "time")),
                   ("policy", self.policy in ("newest", "all")),
                   ("tolerance_s", num(self.tolerance_s) and self.tolerance_s >= 0),
+                  ("late_s", num(self.late_s) and self.late_s >= 0),
                   ("buffer", count(self.buffer, 1) and self.buffer <= 256),
                   ("stall_s", num(self.stall_s) and self.stall_s > 0),
                   ("reconnect_s", num(self.reconnect_s) and self.reconnect_s > 0),
@@ -573,9 +579,12 @@ class StreamSession:
                 best = min(r.buffer, key=lambda f: abs(f.t - t_ref))
                 if abs(best.t - t_ref) <= o.tolerance_s:
                     chosen[r.camera] = best
-            # A live camera without a matching frame yet: wait for it up to the tolerance,
-            # then go on without it (it is late; `missing` says so).
-            if len(chosen) < len(cams) and now - t_ref <= o.tolerance_s:
+            # A live camera with no frame near t_ref: while its frame may still come (it has
+            # none newer either), wait for it up to late_s after the reference frame came;
+            # then go on without it (`missing` says so).
+            waiting = [r for r in cams if r.camera not in chosen
+                       and not (r.buffer and r.buffer[-1].t > t_ref + o.tolerance_s)]
+            if waiting and now - t_ref <= max(o.late_s, o.tolerance_s):
                 return None
             if len(chosen) < o.min_cameras:
                 return None

@@ -405,8 +405,11 @@ def test_loopback_ffmpeg_stream_drops_and_is_picked_up_again(live, video_scene: 
     try:
         time.sleep(0.3)  # let the servers listen
         srcs = {c.name: f"http://127.0.0.1:{p}/cam" for c, p in zip(cams, ports, strict=True)}
-        s = live.manager.start("lo", srcs, {"stall_s": 1.0, "reconnect_s": 0.2,
-                                            "tolerance_s": 0.15})
+        # MJPEG over HTTP arrives in bursts (4-5 frames every 0.5 s here: OpenCV reads the
+        # socket in chunks), so arrival-time grouping needs a tolerance above the burst
+        # period to pair the two cameras.
+        s = live.manager.start("lo", srcs, {"stall_s": 1.5, "reconnect_s": 0.2,
+                                            "tolerance_s": 0.6, "late_s": 1.0})
         wait_for(lambda: sum(1 for e in live.events if e.get("type") == "frameset"
                              and not e["missing"]) >= 2, "frame sets from both servers")
         procs[1].kill()

@@ -41,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sync", choices=["auto", "index", "time"], default="auto")
     p.add_argument("--tolerance", type=float, default=0.1,
                    help="time sync: largest spread of one set's frames, seconds (0.1)")
+    p.add_argument("--late", type=float, default=0.5,
+                   help="time sync: how long a set waits for a live camera's late frame, "
+                        "seconds (0.5)")
     p.add_argument("--realtime", action="store_true",
                    help="read files at their frame rate (as a live camera would deliver)")
     p.add_argument("--loop", action="store_true", help="start files again at their end")
@@ -123,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
                                 method="dchm", config=config))
     files = all(not is_url(s) for s in sources.values())
     policy = args.policy or ("all" if files and not args.realtime else "newest")
-    options = StreamOptions(sync=args.sync, tolerance_s=args.tolerance, policy=policy,
+    options = StreamOptions(sync=args.sync, tolerance_s=args.tolerance, late_s=args.late,
+                            policy=policy,
                             realtime=args.realtime if files else None, loop=args.loop,
                             max_frame_sets=args.max_frame_sets,
                             tracker=json.loads(args.tracker) if args.tracker else {})
