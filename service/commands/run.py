@@ -150,18 +150,21 @@ def run(args: argparse.Namespace) -> int:
     manager.listeners.append(on_event)
     if not args.verbose:
         logging.getLogger("service.streams").setLevel(logging.ERROR)
-    session = manager.start(scene_id, sources, options, allow_any_file=True)
     t0 = time.monotonic()
     tty = sys.stderr.isatty()
-    last_line = ""
+    every = 0.5 if tty else 5.0  # a log file gets a line every 5 s, a terminal a live one
+    next_line = t0 + every
     try:
+        session = manager.start(scene_id, sources, options, allow_any_file=True)
         while session.running:
-            session.join(0.5)
-            if args.duration is not None and time.monotonic() - t0 >= args.duration:
+            session.join(0.25)
+            now = time.monotonic()
+            if args.duration is not None and now - t0 >= args.duration:
                 break
-            if not args.no_progress:
-                last_line = _progress(session.status(), state["people"], state["tracks"])
-                print(("\r" + last_line) if tty else last_line, file=sys.stderr,
+            if not args.no_progress and now >= next_line:
+                next_line = now + every
+                line = _progress(session.status(), state["people"], state["tracks"])
+                print(("\r" + line) if tty else line, file=sys.stderr,
                       end="" if tty else "\n", flush=True)
     finally:
         manager.stop_all()
