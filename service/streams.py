@@ -41,7 +41,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -53,16 +53,8 @@ from dchm.calibration import Calibration
 from dchm.geometry import in_image, project
 from dchm.tracking import Tracker, TrackerConfig
 
-from .forms import Parts, decode_views, split_parts
-from .runtime import (
-    Prepared,
-    Runtime,
-    ServiceInputError,
-    decode_factors,
-    detector_config,
-    reduced_calibration,
-    run_detector,
-)
+from .forms import Parts
+from .runtime import Prepared, Runtime, ServiceInputError, run_detector
 from .state import SceneState
 from .stream_metrics import STREAM_STATS
 
@@ -617,48 +609,51 @@ class StreamSession:
         return len(old)
 
     # -- detection ------------------------------------------------------------------------
-    def _subset_detector(self, cams: tuple[str, ...]) -> tuple[Calibration, Prepared]:
-        """A detector on the calibration of the cameras that remain (cached per subset)."""
-        s = self.scene
-        cal = Calibration(tuple(s.calibration.camera(c) for c in cams), s.calibration.ground,
-                          dict(s.calibration.meta))
+    def _subset_detector(self, cams: tuple[str, ...]) -> Prepared:
+        """A detector on the calibration of the cameras that remain (cached per subset),
+        built by the runtime from the scene with only those cameras (and their
+        background frames), so every other choice of the scene holds."""
         prepared = self._subsets.get(cams)
         if prepared is None:
-            rt = self.runtime
+            s = self.scene
+            cal = Calibration(tuple(s.calibration.camera(c) for c in cams),
+                              s.calibration.ground, dict(s.calibration.meta))
             bgs = {c: s.backgrounds[c] for c in cams} if s.backgrounds else None
-            cfg = detector_config(s.config, segmenter=s.segmenter, depth=s.depth,
-                                  method=s.method, model=rt.model)
-            factors = (decode_factors(cal, cfg) if rt.settings.reduced_decode
-                       else {c: 1 for c in cams})
-            det = rt.detector_factory(reduced_calibration(cal, factors), segmenter=s.segmenter,
-                                 depth=s.depth, method=s.method, backgrounds=bgs,
-                                 config=s.config, model=rt.model)
-            lock = threading.Lock() if (s.segmenter == "background" and not bgs) else None
-            prepared = Prepared(det, factors, lock, s.revision)
+            sub = replace(s, calibration=cal, backgrounds=bgs)
+            prepared = self.runtime._build_scene(sub)  # the runtime's one way to build
             self._subsets[cams] = prepared
-        return cal, prepared
+        return prepared
 
     def _detect(self, fs: FrameSetInput) -> tuple[list[tuple[float, float, float, list[str]]],
                                                   dict[str, float]]:
         from .detection import detect_parts
 
         t0 = time.perf_counter()
-        files = {c: _png(f.image) for c, f in fs.frames.items()}
-        encode_ms = (time.perf_counter() - t0) * 1000.0
         if not fs.missing:
+            # Every camera: the request path itself (the frames as lossless PNG parts).
+            files = {c: _png(f.image) for c, f in fs.frames.items()}
+            encode_ms = (time.perf_counter() - t0) * 1000.0
             res = detect_parts(self.runtime, Parts(fields={"scene": self.scene.scene_id},
                                                    files=files))
-            return res.detections, {"encode": round(encode_ms, 3), **res.timings_ms}
+            return ([_plain(d) for d in res.detections],
+                    {"encode": round(encode_ms, 3), **res.timings_ms})
+        # Some cameras left out: their subset's detector on the frames as they are (scaled
+        # by the detector's decode factors, as a decode would).
         cams = tuple(c for c in self.scene.calibration.names if c in fs.frames)
-        cal, prepared = self._subset_detector(cams)
-        groups = split_parts(Parts(files=files), list(cams), allowed_prefixes=())
-        views = decode_views(groups, cal, need_masks=False, need_depths=False,
-                             factors=prepared.factors)
-        out = run_detector(prepared.detector, views.images, None, None, prepared.lock)
-        tm = {"encode": round(encode_ms, 3), "decode": round(views.decode_ms, 3)}
+        prepared = self._subset_detector(cams)
+        images = {}
+        for c in cams:
+            img, f = fs.frames[c].image, int(prepared.factors.get(c, 1))
+            if f > 1:
+                h, w = img.shape[:2]
+                img = cv2.resize(img, (w // f, h // f), interpolation=cv2.INTER_AREA)
+            images[c] = img
+        prep_ms = (time.perf_counter() - t0) * 1000.0
+        out = run_detector(prepared.detector, images, None, None, prepared.lock)
+        tm = {"decode": round(prep_ms, 3)}
         tm.update({("detector_total" if k == "total" else k): round(v, 3)
                    for k, v in out.timings_ms.items()})
-        return out.detections, tm
+        return [_plain(d) for d in out.detections], tm
 
     def _event(self, fs: FrameSetInput, dets: list[tuple[float, float, float, list[str]]],
                timings: dict[str, float]) -> dict[str, Any]:
@@ -765,6 +760,15 @@ class StreamSession:
                 "frame_sets": self.frame_sets, "skipped": self.skipped,
                 "latency_ms": self.latency_summary(), "cameras": cams,
                 "cameras_down": down, "error": self.error}
+
+
+def _plain(d: Any) -> tuple[float, float, float, list[str]]:
+    """A detection as ``(x, y, confidence, views)``, from a tuple or a Detection object."""
+    if isinstance(d, tuple):
+        x, y, c, v = d
+    else:
+        x, y, c, v = d.x, d.y, d.confidence, d.views
+    return float(x), float(y), float(c), [str(n) for n in v]
 
 
 def first_camera(fs: FrameSetInput) -> str:

@@ -431,3 +431,26 @@ def test_loopback_ffmpeg_stream_drops_and_is_picked_up_again(live, video_scene: 
         for p in procs:
             p.kill()
             p.wait(5)
+
+
+def test_a_frame_set_without_one_camera_runs_the_real_detector(video_scene: Path) -> None:
+    """Cameras left out: the scene's detector rebuilt on the remaining cameras (their
+    calibration and background frames) finds the people those cameras see."""
+    from service.streams import Frame, FrameSetInput, StreamSession
+
+    ds = Dataset.open(video_scene)
+    rt = Runtime(Settings(no_model=True))
+    rt.register(SceneState(scene_id="v", calibration=ds.calibration,
+                           backgrounds=ds.backgrounds(), segmenter="background",
+                           depth="cardboard", method="dchm"))
+    srcs = {c: str(video_scene / "videos" / f"{c}.mkv") for c in ds.calibration.names}
+    s = StreamSession(rt, rt.store.get("v"), srcs, StreamOptions(policy="all"))
+    full = ds.load_frame(1).images
+    now = time.monotonic()
+    frames = {c: Frame(1, now, time.time(), full[c]) for c in ("C1", "C2", "C3")}
+    dets, timings = s._detect(FrameSetInput(frames, ["C4"], 0))
+    dets_all, _ = s._detect(FrameSetInput({**frames, "C4": Frame(1, now, time.time(),
+                                                                 full["C4"])}, [], 0))
+    assert dets and dets_all and "detector_total" in timings
+    assert all(set(v) <= {"C1", "C2", "C3"} for *_, v in dets)
+    assert ("C1", "C2", "C3") in s._subsets  # built once, kept for the next sets
