@@ -4,7 +4,8 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: demo test lint bench-accuracy bench-latency bench-train bench-simulate bench-schema bench-fuzz clean
+.PHONY: demo test lint bench-accuracy bench-latency bench-train bench-simulate bench-schema \
+        bench-fuzz bench-tracking bench-stream clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -47,6 +48,12 @@ bench-fuzz: $(VENV)/.stamp-all
 
 bench-simulate: $(VENV)/.stamp-all
 	$(PY) bench/bench_simulate.py
+
+bench-tracking: $(VENV)/.stamp-all
+	$(PY) bench/tracking_bench.py
+
+bench-stream: $(VENV)/.stamp-all
+	$(PY) bench/stream_latency.py
 
 clean:
 	rm -rf $(VENV) dchm-demo .pytest_cache

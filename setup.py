@@ -14,5 +14,6 @@ setup(
               "dchm.shipped_models"],
     package_dir={"dchm.shipped_models": "models"},
     package_data={"dchm": ["py.typed"],
-                  "dchm.shipped_models": ["*.onnx", "*.json", "README.md"]},
+                  "dchm.shipped_models": ["*.onnx", "*.json", "README.md"],
+                  "service": ["static/*.html"]},  # the live page, /scenes/{id}/view
 )

@@ -24,12 +24,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import dchm
 
-from .api.routes import detect, health, scenes
+from .api.routes import detect, health, scenes, streams, view
 from .core.config import Settings
 from .errors import CapacityFull, ServiceInputError, UnknownScene
+from .events import install as install_streams
+from .events import uninstall as uninstall_streams
 from .metrics import Metrics
 from .middleware import RequestLimitsMiddleware
 from .runtime import Runtime
+from .stream_metrics import STREAM_STATS
 
 __all__ = ["create_app", "app"]
 
@@ -59,7 +62,9 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.runtime = runtime or Runtime.start(settings)
+        install_streams(app, app.state.runtime)
         yield
+        uninstall_streams(app)
         app.state.runtime = None
 
     app = FastAPI(
@@ -73,10 +78,12 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     )
     app.state.runtime = None
     app.state.metrics = Metrics(lambda: getattr(app.state, "runtime", None))
+    STREAM_STATS.register(app.state.metrics.registry)
 
     def _answer(request: Request, status: int, detail: str, reason: str) -> JSONResponse:
         app.state.metrics.refuse(reason)
         return JSONResponse(status_code=status, content={"detail": detail})
+    app.state.streams = None
 
     @app.exception_handler(ServiceInputError)
     async def _input_error(request: Request, exc: ServiceInputError) -> JSONResponse:
@@ -159,6 +166,8 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+    app.include_router(streams.router)
+    app.include_router(view.router)
     return app
 
 

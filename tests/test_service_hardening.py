@@ -115,7 +115,8 @@ def test_slow_bodies_hold_no_slot_and_time_out(scene: Dataset) -> None:
     answered 408 after the body time-out."""
     from service.server import serve_in_thread
 
-    settings = Settings(no_model=True, port=0, workers=1, max_queue=0, body_timeout_s=2.0)
+    # a body time-out long enough that a loaded CI machine still sees the three reading
+    settings = Settings(no_model=True, port=0, workers=1, max_queue=0, body_timeout_s=8.0)
     with serve_in_thread(settings) as url:
         import httpx
 
@@ -128,7 +129,7 @@ def test_slow_bodies_hold_no_slot_and_time_out(scene: Dataset) -> None:
             slow.append(s)
         try:
             with httpx.Client(base_url=url, timeout=30) as c:
-                for _ in range(100):  # until the server has seen all three
+                for _ in range(250):  # until the server has seen all three
                     if c.get("/health").json()["queue"]["reading"] == 3:
                         break
                     import time

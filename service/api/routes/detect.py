@@ -20,6 +20,7 @@ from fastapi import APIRouter, Request
 
 from ...choices import DEPTHS, METHODS, SEGMENTERS
 from ...detection import detect_parts
+from ...events import pop_frame_set
 from ...schemas import Detection, DetectResponse
 from ..deps import RuntimeDep, read_parts
 from ..errors import error_responses
@@ -73,7 +74,9 @@ _DETECT_BODY: dict[str, Any] = {
 )
 async def detect(request: Request, runtime: RuntimeDep) -> DetectResponse:
     t0 = time.perf_counter()
+    received = time.time()
     parts = await read_parts(request, runtime.settings)
+    frame_set, timestamp = pop_frame_set(parts, received)
     parse_ms = (time.perf_counter() - t0) * 1000.0
     result, queue_ms = await runtime.admission.run(detect_parts, runtime, parts)
     timings = {"parse": round(parse_ms, 3), "queue": round(queue_ms, 3), **result.timings_ms,
@@ -85,4 +88,4 @@ async def detect(request: Request, runtime: RuntimeDep) -> DetectResponse:
         detections=[Detection.model_validate(d) for d in result.detections],
         timings_ms=timings, scene=result.scene, model=result.model,
         segmenter=result.segmenter, depth=result.depth, method=result.method,
-        cameras=result.cameras)
+        cameras=result.cameras, frame_set=frame_set, timestamp=timestamp)

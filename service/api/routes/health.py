@@ -19,7 +19,7 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/health", response_model=HealthResponse, summary="Liveness and loaded models")
-def health(runtime: RuntimeDep) -> HealthResponse:
+def health(runtime: RuntimeDep, request: Request) -> HealthResponse:
     m = runtime.model
     note = runtime.model_error
     if m is None and note is None:
@@ -39,6 +39,8 @@ def health(runtime: RuntimeDep) -> HealthResponse:
         scenes=len(runtime.store),
         queue=QueueStatus(**runtime.admission.snapshot()),
         uptime_s=round(time.time() - runtime.started, 3),
+        streams=streams.summary() if (streams := getattr(request.app.state, "streams",
+                                                         None)) else None,
     )
 
 
