@@ -25,6 +25,8 @@ __all__ = [
     "FALSE_COLOUR",
     "DETECTION_COLOUR",
     "GT_COLOUR",
+    "MASK_COLOUR",
+    "plot_diagnosis",
     "PERSON_HEIGHT",
     "bev_counts",
     "plot_bev",
@@ -38,6 +40,8 @@ FALSE_COLOUR = (255, 140, 0)
 #: Overlay colours (RGB): projected detections and projected GT.
 DETECTION_COLOUR = (0, 255, 0)
 GT_COLOUR = (255, 0, 255)
+#: Tint of segmented foreground in camera overlays (RGB).
+MASK_COLOUR = (40, 120, 255)
 #: Height of the drawn person line in the overlay, metres (foot to head).
 PERSON_HEIGHT = 1.7
 
@@ -212,6 +216,19 @@ def _draw_people(img: np.ndarray, cam: Camera, xy: np.ndarray, colour: tuple[int
     return n
 
 
+def _tint_mask(tile: np.ndarray, labels: np.ndarray) -> None:
+    """Tint (in place) the foreground of ``labels`` (resized to the tile) and outline it."""
+    lab = cv2.resize(labels.astype(np.int32), (tile.shape[1], tile.shape[0]),
+                     interpolation=cv2.INTER_NEAREST)
+    fg = lab > 0
+    if not fg.any():
+        return
+    tile[fg] = (0.55 * tile[fg] + 0.45 * np.array(MASK_COLOUR)).astype(np.uint8)
+    edges = cv2.morphologyEx(lab.astype(np.float32), cv2.MORPH_GRADIENT,
+                             np.ones((3, 3), np.uint8)) > 0
+    tile[edges & fg] = MASK_COLOUR
+
+
 def plot_camera_overlay(
     images: Mapping[str, np.ndarray],
     calibration: Calibration,
@@ -222,6 +239,7 @@ def plot_camera_overlay(
     max_width: int = 1920,
     columns: int | None = None,
     height: float = PERSON_HEIGHT,
+    masks: Mapping[str, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Tile the camera views with projected detections (and optionally GT) drawn in.
 
@@ -238,6 +256,8 @@ def plot_camera_overlay(
     gt_xy: optional (M, 2) GT ground points, metres.
     max_width: width of the tiled picture, pixels (tiles are scaled down to fit).
     columns: tiles per row; default ``ceil(sqrt(n_views))``.
+    masks: optional camera name -> (h, w) int label image (any size): foreground is tinted
+        in :data:`MASK_COLOUR` and each blob outlined, so wrong masks show.
 
     Returns
     -------
@@ -262,6 +282,8 @@ def plot_camera_overlay(
                              f"{img.shape} {img.dtype}")
         tile = np.ascontiguousarray(cv2.resize(img, (tile_w, tile_h), interpolation=cv2.INTER_AREA))
         cam = calibration.camera(name).resized(tile_w, tile_h)
+        if masks is not None and name in masks:
+            _tint_mask(tile, np.asarray(masks[name]))
         if gt is not None:
             _draw_people(tile, cam, gt, GT_COLOUR, thick, height)
         _draw_people(tile, cam, det, DETECTION_COLOUR, thick, height)
@@ -275,3 +297,42 @@ def plot_camera_overlay(
         write_image(path, canvas)
     return canvas
 
+
+
+def plot_diagnosis(
+    images: Mapping[str, np.ndarray],
+    calibration: Calibration,
+    detections_xy: np.ndarray,
+    path: str | Path,
+    *,
+    gt_xy: np.ndarray | None = None,
+    masks: Mapping[str, np.ndarray] | None = None,
+    title: str | None = None,
+    max_width: int = 1400,
+) -> Path:
+    """One picture of a frame set, for finding out why it went wrong: the camera tiles with
+    the segmented masks, projected detections (green) and GT (magenta) on the left, the
+    bird's-eye view (matched, missed, false positives) on the right.
+
+    images: camera name -> (H, W, 3) uint8 RGB; detections_xy: (N, 2) metres; gt_xy:
+    optional (M, 2) metres; masks: optional camera name -> (h, w) int labels.
+    Returns the PNG path written.
+    """
+    import tempfile
+
+    from .imageio import read_image, write_image
+
+    tiles = plot_camera_overlay(images, calibration, detections_xy, None, gt_xy=gt_xy,
+                                max_width=max_width, masks=masks)
+    with tempfile.TemporaryDirectory() as tmp:
+        bev_path = Path(tmp) / "bev.png"
+        plot_bev(np.zeros((0, 2)) if gt_xy is None else gt_xy, detections_xy,
+                 calibration.ground, bev_path, title=title, cameras=calibration,
+                 width_px=max(300, tiles.shape[0] * 2 // 3))
+        bev = read_image(bev_path)
+    h = tiles.shape[0]
+    bw = max(1, int(round(bev.shape[1] * h / bev.shape[0])))
+    bev = cv2.resize(bev, (bw, h), interpolation=cv2.INTER_AREA)
+    out = Path(path)
+    write_image(out, np.concatenate([tiles, bev], axis=1))
+    return out

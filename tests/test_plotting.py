@@ -135,3 +135,26 @@ def test_overlay_scales_tiles_and_skips_points_behind(look_at_camera) -> None:
     assert not _near(t2, DETECTION_COLOUR).any()
     with pytest.raises(ValueError, match="no image"):
         plot_camera_overlay({"C9": images["C1"]}, calib, behind, None)
+
+
+def test_overlay_tints_masks_and_diagnosis_puts_bev_beside(tmp_path: Path, look_at_camera
+                                                           ) -> None:
+    from dchm.plotting import MASK_COLOUR, plot_diagnosis
+
+    calib, images = _two_views(look_at_camera)
+    mask = np.zeros((45, 80), np.int32)          # any size: resized to the tile
+    mask[10:30, 5:20] = 3
+    tiled = plot_camera_overlay(images, calib, np.zeros((0, 2)), None, max_width=320,
+                                masks={"C1": mask})
+    c1, c2 = tiled[:, :160], tiled[:, 160:]
+    tinted = ~np.all(c1 == 90, axis=2)
+    assert tinted[25:55, 15:35].all() and not tinted[70:, 100:].any()
+    assert _has_colour_at(c1, MASK_COLOUR, (10, 20), r=2)   # the outline
+    assert np.all(c2[30:] == 90)                             # no mask given for C2
+    out = plot_diagnosis(images, calib, np.array([[4.0, 3.0]]), tmp_path / "d.png",
+                         gt_xy=np.array([[2.0, 2.0]]), masks={"C1": mask}, title="f 1",
+                         max_width=320)
+    pic = read_image(out)
+    assert pic.shape[0] == 90 and pic.shape[1] > 320
+    assert _near(pic[:, :320], DETECTION_COLOUR).any()      # the tiles, detections drawn
+    assert _near(pic[:, 320:], MATCHED_COLOUR).any() or _near(pic[:, 320:], MISSED_COLOUR).any()
