@@ -9,7 +9,7 @@ is both. The route adds the transport (admission, worker thread, parse and queue
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from .errors import ServiceInputError, UnknownScene
@@ -30,6 +30,8 @@ from .runtime import Runtime, run_detector
 from .state import SceneState
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from dchm.calibration import Calibration
     from dchm.pipeline import Detection
 
@@ -55,7 +57,9 @@ class DetectRequest:
 @dataclass
 class FrameSetResult:
     """detections: the detector's (best first); timings_ms: decode + the detector's stages
-    (its ``total`` renamed ``detector_total``); the choices that served it."""
+    (its ``total`` renamed ``detector_total``); the choices that served it; masks: camera
+    name -> the label image the detector segmented (processing resolution), not sent by
+    the route."""
 
     detections: list[Detection]
     timings_ms: dict[str, float]
@@ -65,6 +69,7 @@ class FrameSetResult:
     depth: str
     method: str
     cameras: list[str]
+    masks: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def parse_detect(runtime: Runtime, parts: Parts) -> DetectRequest:
@@ -137,7 +142,8 @@ def run_detect(runtime: Runtime, req: DetectRequest) -> FrameSetResult:
     return FrameSetResult(
         detections=out.detections, timings_ms=timings,
         scene=req.scene.scene_id if req.scene else None, model=prepared.model,
-        segmenter=req.segmenter, depth=req.depth, method=req.method, cameras=cal.names)
+        segmenter=req.segmenter, depth=req.depth, method=req.method, cameras=cal.names,
+        masks=out.masks)
 
 
 def detect_parts(runtime: Runtime, parts: Parts) -> FrameSetResult:

@@ -4,7 +4,9 @@
 background frames), sends each frame set of a split, collects the detections, writes them in
 the MVDet text form (``frame x y``, metres), scores them (MODA / MODP / precision / recall
 against the dataset's ground truth, every frame of the split scored, so a failed frame counts
-as missed people) and saves bird's-eye-view plots.
+as missed people), splits the errors by cause (:mod:`dchm.errors`) and saves plots: bird's-eye
+views, and for the worst frames a diagnosis picture (camera tiles with the masks the detector
+segmented, projected detections and GT, beside the bird's-eye view).
 
 Backends:
 
@@ -12,7 +14,9 @@ Backends:
   any ``httpx.Client`` works, including FastAPI's ``TestClient``. Image files go as they are on
   disk; masks and depth maps as 16-bit PNGs.
 * :class:`LocalBackend` runs the service's own code (registration, decoding, detection) in
-  this process on the same file parts, so its answers equal the service's.
+  this process on the same file parts, so its answers equal the service's. It also keeps the
+  masks of the last frame set (:attr:`LocalBackend.last_masks`), which the diagnosis
+  pictures show; over HTTP they are drawn without masks.
 
 A frame that fails is retried ``options.retries`` times by :func:`replay` (the only retry
 loop; a 503 first waits its ``Retry-After``) and, if it still fails, reported in
@@ -35,6 +39,7 @@ import numpy as np
 
 from dchm.calibration import Calibration
 from dchm.datasets import Dataset, ground_truth_rows
+from dchm.errors import ErrorSplit, error_split, frame_errors
 from dchm.evaluation import ModResult, evaluate_mod, write_points
 from dchm.imageio import DEPTH_PNG_SCALE, encode_image
 
@@ -50,6 +55,8 @@ __all__ = [
     "LocalBackend",
     "median_backgrounds",
     "scene_backgrounds",
+    "gt_views",
+    "diagnosis_plot",
     "replay",
 ]
 
@@ -76,8 +83,10 @@ class ReplayOptions:
         service learns it), ``"auto"`` (dataset if present, else median).
     scene_id: scene id to register; default from the dataset folder name.
     config: DetectorConfig overrides (nested JSON).
-    plots: folder for BEV plots (``None`` = no plots); plot_frames: how many single-frame
-        plots (evenly spaced), besides one of all frames.
+    plots: folder for plots (``None`` = no plots); plot_frames: how many single-frame BEV
+        plots (evenly spaced), besides one of all frames; diagnosis: how many of the worst
+        annotated frames (most false positives + misses, :meth:`ErrorSplit.worst`) get a
+        diagnosis picture ``diag_<frame>.png``.
     model_name: register the scene with this depth model of the service's model folder
         (by name; ``None`` = the service's default model).
     retries: extra tries per failed frame (503s included: the replay loop is the only
@@ -94,6 +103,7 @@ class ReplayOptions:
     config: dict[str, Any] = field(default_factory=dict)
     plots: Path | None = None
     plot_frames: int = 3
+    diagnosis: int = 3
     retries: int = 1
     model_name: str | None = None
     median_frames: int = 25
@@ -117,7 +127,10 @@ class ReplayResult:
     timings_ms: one dict per frame (the service's per-stage timings, plus ``client``: the
         round trip seen by the client).
     failed: frames that failed after the retries.
-    plots: PNG paths written.
+    plots: PNG paths written (BEV plots, then the diagnosis pictures, worst frame first).
+    errors: false positives and misses by cause over the scored frames (``None`` without
+        annotations); ``errors.per_frame`` holds ``(frame, FP, FN)`` per scored frame.
+    diagnosed: the frames that got a diagnosis picture, worst first.
     """
 
     scene_id: str
@@ -128,6 +141,8 @@ class ReplayResult:
     timings_ms: list[dict[str, float]]
     failed: list[FrameFailure]
     plots: list[Path]
+    errors: ErrorSplit | None = None
+    diagnosed: list[int] = field(default_factory=list)
 
 
 class Backend(Protocol):
@@ -254,6 +269,9 @@ class LocalBackend:
         from .runtime import Runtime
 
         self.runtime = Runtime(settings or Settings(no_model=True), model=model)
+        #: camera name -> the label image the detector segmented in the last frame set
+        #: (processing resolution); ``None`` before the first frame set or after a failure.
+        self.last_masks: dict[str, np.ndarray] | None = None
 
     def register(self, scene_id: str, calibration: Calibration,
                  backgrounds: Mapping[str, np.ndarray] | None, options: ReplayOptions) -> None:
@@ -276,10 +294,12 @@ class LocalBackend:
         from .detection import detect_parts
         from .forms import Parts
 
+        self.last_masks = None
         t0 = time.perf_counter()
         parts = Parts(fields={"scene": scene_id},
                       files={name: data for name, (_, data, _) in frame_files(ds, frame, options)})
         res = detect_parts(self.runtime, parts)
+        self.last_masks = dict(res.masks) or None
         dets = [d.to_dict() for d in res.detections]
         return dets, {**res.timings_ms, "total": (time.perf_counter() - t0) * 1000.0}
 
@@ -323,6 +343,18 @@ def default_scene_id(ds: Dataset) -> str:
     return sid or "replay"
 
 
+def gt_views(ds: Dataset, frames: list[int]) -> dict[int, np.ndarray]:
+    """Per annotated frame, (N,) int: in how many views each GT person has a box, in the
+    order of :meth:`Dataset.ground_truth` (the ``gt_views`` of :func:`dchm.errors.error_split`)."""
+    out: dict[int, np.ndarray] = {}
+    for f in frames:
+        g = ds.ground_truth(f)
+        seen = [np.all(np.isfinite(b), axis=1) for b in g.boxes.values()]
+        out[int(f)] = (np.sum(seen, axis=0).astype(np.int64) if seen
+                       else np.zeros(len(g), np.int64))
+    return out
+
+
 def replay(ds: Dataset, backend: Backend, options: ReplayOptions | None = None,
            out: str | Path | None = None) -> ReplayResult:
     """Replay ``options.split`` of ``ds`` through ``backend``; write ``out`` (``frame x y``)."""
@@ -338,6 +370,8 @@ def replay(ds: Dataset, backend: Backend, options: ReplayOptions | None = None,
     backgrounds = (scene_backgrounds(ds, opts.background, opts.median_frames)
                    if opts.segmenter == "background" else None)
     backend.register(scene_id, ds.calibration, backgrounds, opts)
+    annotated = set(ds.annotated_frames)
+    worst = _WorstMasks(opts.diagnosis if opts.plots is not None else 0)
     rows: list[tuple[float, float, float, float]] = []
     timings: list[dict[str, float]] = []
     failed: list[FrameFailure] = []
@@ -359,18 +393,84 @@ def replay(ds: Dataset, backend: Backend, options: ReplayOptions | None = None,
             timings.append(tm)
             rows += [(float(frame), float(d["x"]), float(d["y"]), float(d["confidence"]))
                      for d in dets]
+            if worst.n and frame in annotated:
+                worst.offer(ds, frame, dets, getattr(backend, "last_masks", None))
             bar.set_postfix(people=len(dets))
             break
     bar.close()
     pred = np.array(rows, dtype=np.float64).reshape(-1, 4)
     if out is not None:
         write_points(out, pred[:, :3])
-    annotated = set(ds.annotated_frames)
     scored = [f for f in frames if f in annotated]
     gt = ground_truth_rows(ds, scored) if scored else np.zeros((0, 3))
     metrics = evaluate_mod(gt, pred[:, :3], frames=scored) if scored else None
-    plots = _plots(ds, frames, gt, pred, opts, metrics) if opts.plots is not None else []
-    return ReplayResult(scene_id, frames, pred, gt, metrics, timings, failed, plots)
+    errors = (error_split(gt, pred[:, :3], scored, ground=ds.calibration.ground,
+                          gt_views=gt_views(ds, scored)) if scored else None)
+    plots: list[Path] = []
+    diagnosed: list[int] = []
+    if opts.plots is not None:
+        plots = _plots(ds, frames, gt, pred, opts, metrics)
+        if errors is not None and opts.diagnosis > 0:
+            diagnosed = errors.worst(opts.diagnosis)
+            plots += [diagnosis_plot(ds, f, gt, pred, Path(opts.plots) / f"diag_{f:05d}.png",
+                                     masks=worst.masks.get(f))
+                      for f in diagnosed]
+    return ReplayResult(scene_id, frames, pred, gt, metrics, timings, failed, plots, errors,
+                        diagnosed)
+
+
+class _WorstMasks:
+    """The masks of the ``n`` worst frames seen so far, ranked as :meth:`ErrorSplit.worst`
+    ranks them (most FP + FN first, then the lower frame number), so the frames that end up
+    worst still have their masks when the replay is done, with at most ``n`` kept."""
+
+    def __init__(self, n: int) -> None:
+        self.n = max(0, int(n))
+        self.masks: dict[int, dict[str, np.ndarray] | None] = {}
+        self._key: dict[int, tuple[int, int]] = {}
+
+    def offer(self, ds: Dataset, frame: int, dets: list[dict[str, Any]],
+              masks: Mapping[str, np.ndarray] | None) -> None:
+        pred = np.array([[d["x"], d["y"]] for d in dets], np.float64).reshape(-1, 2)
+        _, fp, fn = frame_errors(ds.ground_truth(frame).positions, pred,
+                                 frame=frame).per_frame[0]
+        if fp + fn == 0:
+            return
+        self._key[frame] = (-(fp + fn), frame)
+        self.masks[frame] = dict(masks) if masks else None
+        if len(self._key) > self.n:
+            drop = max(self._key, key=self._key.__getitem__)
+            del self._key[drop], self.masks[drop]
+
+
+def _causes(counts: Mapping[str, int]) -> str:
+    parts = [f"{k} {v}" for k, v in counts.items() if v]
+    return f" ({', '.join(parts)})" if parts else ""
+
+
+def diagnosis_plot(ds: Dataset, frame: int, gt: np.ndarray, pred: np.ndarray, path: Path, *,
+                   masks: Mapping[str, np.ndarray] | None = None,
+                   label: str | None = None) -> Path:
+    """The diagnosis picture of one frame (:func:`dchm.plotting.plot_diagnosis`).
+
+    gt, pred: ``[frame, x, y, ...]`` rows, metres (this frame's are picked); masks: the
+    detector's label images of this frame (``None``: tiles without masks); label: a title
+    prefix. An annotated frame's title counts its false positives and misses by cause.
+    """
+    from dchm.imageio import read_image
+    from dchm.plotting import plot_diagnosis
+
+    images = {n: read_image(ds.image_path(n, frame)) for n in ds.calibration.names}
+    g, p = gt[gt[:, 0] == frame, 1:3], pred[pred[:, 0] == frame, 1:3]
+    title = f"{label + ': ' if label else ''}frame {frame}"
+    if frame in set(ds.annotated_frames):
+        one = frame_errors(g, p, frame=frame, ground=ds.calibration.ground,
+                           gt_views=gt_views(ds, [frame]).get(frame))
+        title += (f"; FP {sum(one.fp.values())}{_causes(one.fp)}, "
+                  f"FN {sum(one.fn.values())}{_causes(one.fn)}")
+    if masks is None:
+        title += " (no masks)"
+    return plot_diagnosis(images, ds.calibration, p, path, gt_xy=g, masks=masks, title=title)
 
 
 def _plots(ds: Dataset, frames: list[int], gt: np.ndarray, pred: np.ndarray,

@@ -281,10 +281,13 @@ class ModelRegistry:
 @dataclass
 class DetectionOutput:
     """The detector's detections (:class:`dchm.pipeline.Detection`, the one detection type
-    until the JSON edge) and its per-stage milliseconds."""
+    until the JSON edge), its per-stage milliseconds, and the label image it segmented per
+    view (processing resolution; empty when the detector returns none). The routes send no
+    masks; :class:`service.replay.LocalBackend` keeps them for diagnosis pictures."""
 
     detections: list[Detection]
     timings_ms: dict[str, float]
+    masks: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def detector_config(config: Mapping[str, Any] | None, *, segmenter: str, depth: str,
@@ -375,7 +378,8 @@ def run_detector(detector: Detector, images: Mapping[str, np.ndarray],
     except FrameSetError as exc:
         raise ServiceInputError(str(exc)) from None
     return DetectionOutput(list(res.detections),
-                           {str(k): float(v) for k, v in res.timings_ms.items()})
+                           {str(k): float(v) for k, v in res.timings_ms.items()},
+                           dict(getattr(res, "masks", None) or {}))
 
 
 def calibration_key(calibration: Calibration) -> str:

@@ -43,7 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "--model-name (default: the shipped models)")
     p.add_argument("--token", default=None, help="bearer token of a service started with "
                    "DCHM_AUTH_TOKEN (default: $DCHM_TOKEN)")
-    p.add_argument("--plots", default=None, help="folder for bird's-eye-view PNGs")
+    p.add_argument("--plots", default=None, help="folder for PNGs: bird's-eye views, and "
+                   "for the worst annotated frames a diagnosis picture (camera tiles with the "
+                   "detector's masks, projected detections and GT, beside the bird's-eye view)")
+    p.add_argument("--worst", type=int, default=3, help="how many worst frames get a "
+                   "diagnosis picture with --plots (default 3; 0 = none)")
     p.add_argument("--scene", default=None, help="scene id to register (default: folder name)")
     p.add_argument("--max-frames", type=int, default=None, help="replay at most N frames")
     p.add_argument("--timeout", type=float, default=120.0, help="HTTP timeout, seconds")
@@ -67,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     opts = ReplayOptions(split=args.split, segmenter=args.segmenter, depth=args.depth,
                          method=args.method, background=args.background, scene_id=args.scene,
                          config=config, plots=Path(args.plots) if args.plots else None,
+                         diagnosis=args.worst,
                          max_frames=args.max_frames, progress=not args.no_progress,
                          model_name=args.model_name)
     if args.local:
@@ -107,6 +112,8 @@ def report(res, out: str) -> int:  # res: ReplayResult
               f"p95 {np.percentile(tot, 95):.1f} ms (service total)")
     if res.metrics is not None:
         print(res.metrics.summary())
+        if res.errors is not None:
+            print(f"errors by cause: {res.errors.summary()}")
     else:
         print("no annotations for these frames: no metrics")
     for p in res.plots:
