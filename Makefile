@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
 .PHONY: demo test lint bench-accuracy bench-latency bench-train bench-simulate bench-schema \
-        bench-fuzz bench-tracking bench-stream clean
+        bench-fuzz bench-tracking bench-stream bench-real clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -54,6 +54,11 @@ bench-tracking: $(VENV)/.stamp-all
 
 bench-stream: $(VENV)/.stamp-all
 	$(PY) bench/stream_latency.py
+
+# terrace-dev, the MultiviewX sample and the synthetic bench scene through the replay path;
+# SITE_MODEL=site.onnx adds the site-trained row on terrace's test split.
+bench-real: $(VENV)/.stamp-all
+	$(PY) bench/real_bench.py $(if $(SITE_MODEL),--site-model $(SITE_MODEL))
 
 clean:
 	rm -rf $(VENV) dchm-demo .pytest_cache

@@ -1,0 +1,301 @@
+"""Real-footage bench: the service's detector on terrace-dev, the MultiviewX sample and the
+held-out synthetic scene, with errors split by cause and pictures of the worst frames.
+
+    python bench/real_bench.py [--site-model SITE.onnx] [--sites terrace-dev multiviewx synthetic]
+                               [--config JSON] [--worst 3] [--out bench/results]
+                               [--plots-dir out/real_bench]
+
+Every row is one :func:`service.replay.replay` through :class:`service.replay.LocalBackend`
+with ``ReplayOptions(depth=..., method=..., split=..., background="auto")``, so its figures
+equal what ``dchm replay --local`` prints for the same choices, and the detector's settings
+are whatever ``dchm.config.DetectorConfig()`` holds at run time (``--config`` overrides,
+as ``dchm replay --config`` does; the bench fixes none).
+
+Sites (``--sites``: names below, or ``NAME=PATH`` to point a name at another folder; a
+name that is none of these is a plain dataset folder benched like the MultiviewX sample
+without the annotation offset):
+
+* ``terrace-dev`` (``../shared/data/terrace-dev``): foot-point baseline, cardboard depth and
+  the shipped ONNX on all frames (every annotated one scored), then cardboard, shipped and,
+  with ``--site-model`` (an ONNX with its card JSON beside it), the site-trained ONNX on the
+  test split (``test_frames`` of its ``positions.json``), with the site-trained row's MODA
+  difference to the other two as a 95 % paired bootstrap interval over frames
+  (``bench/train_bench.py``'s ``paired_ci``).
+* ``multiviewx`` (``../shared/data/multiviewx-sample``, annotation offset 1: annotation file
+  k+1 belongs with image k): foot-point, cardboard, shipped, all frames.
+* ``synthetic``: the held-out synthetic bench scene (seed 20261213, 7 cameras, 30 people, 20
+  frames, 960x540; generated as ``bench/accuracy.py`` does and cached in
+  ``out/scene-20261213``, or the folder given as ``synthetic=PATH``): the same three rows.
+
+Columns: MODA, MODP, precision, recall (0.5 m), false positives by cause (ghost, duplicate,
+offset, outside) and misses by cause (missed, merged, offset, unseen; ``dchm.errors``), the
+mean detector time per frame set (the service's ``detector_total``, ms). For every row the
+``--worst`` worst frames get a diagnosis picture (camera tiles with the detector's masks,
+projected detections and GT, beside the bird's-eye view) under ``--plots-dir``.
+Writes ``OUT/real_bench.md`` (the printed tables) and ``OUT/real_bench.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from accuracy import _display_path, ensure_scene  # noqa: E402
+from train_bench import _ci, paired_ci  # noqa: E402
+
+from dchm.config import DetectorConfig  # noqa: E402
+from dchm.datasets import Dataset  # noqa: E402
+from dchm.errors import FN_CAUSES, FP_CAUSES  # noqa: E402
+
+log = logging.getLogger("bench.real_bench")
+
+SHARED = REPO.parent / "shared" / "data"
+SYNTHETIC_SEED = 20261213
+
+
+@dataclass(frozen=True)
+class Row:
+    """One method: its key, label and the replay choices that run it."""
+
+    key: str
+    label: str
+    method: str
+    depth: str
+    model: str | None  # "shipped", "site" or None (no ONNX)
+
+
+ROWS = {
+    "footpoint": Row("footpoint", "foot-point baseline", "footpoint", "cardboard", None),
+    "cardboard": Row("cardboard", "DCHM, cardboard depth", "dchm", "cardboard", None),
+    "shipped": Row("shipped", "DCHM, shipped ONNX", "dchm", "onnx", "shipped"),
+    "site": Row("site", "DCHM, site-trained ONNX", "dchm", "onnx", "site"),
+}
+
+
+@dataclass(frozen=True)
+class Site:
+    """A site to bench: its folder, annotation offset and whether it has the test-split
+    section (site-trained model, paired intervals)."""
+
+    name: str
+    root: Path
+    annotation_offset: int = 0
+    test_section: bool = False
+    synthetic: bool = False
+
+
+def resolve_sites(entries: list[str], synthetic_dir: Path) -> list[Site]:
+    """``--sites`` entries (``NAME`` or ``NAME=PATH``) -> sites."""
+    known = {"terrace-dev": (SHARED / "terrace-dev", 0, True, False),
+             "multiviewx": (SHARED / "multiviewx-sample", 1, False, False),
+             "synthetic": (synthetic_dir, 0, False, True)}
+    out = []
+    for e in entries:
+        name, _, path = e.partition("=")
+        if name in known:
+            root, off, test, syn = known[name]
+            out.append(Site(name, Path(path) if path else root, off, test, syn))
+        elif path:
+            out.append(Site(name, Path(path)))
+        else:
+            p = Path(name)
+            out.append(Site(p.name or name, p))
+    return out
+
+
+def per_frame_rows(res: Any) -> np.ndarray:
+    """(F, 7) ``[frame, TP, FP, FN, GT, 0, 0]`` of a replay's scored frames (the rows
+    ``paired_ci`` reads; no misalignment here)."""
+    gt_n = {int(f): int(n) for f, n in zip(*np.unique(res.ground_truth[:, 0],
+                                                       return_counts=True), strict=True)}
+    rows = [[f, gt_n.get(f, 0) - fn, fp, fn, gt_n.get(f, 0), 0.0, 0.0]
+            for f, fp, fn in res.errors.per_frame]
+    return np.asarray(rows, float).reshape(-1, 7)
+
+
+def run_row(ds: Dataset, split: str, row: Row, model: Any, config: dict, plots: Path | None,
+            worst: int) -> dict:
+    """One row: a replay of ``split`` through the local backend (diagnosis pictures of its
+    ``worst`` frames and a BEV of all frames in ``plots``); its record."""
+    from service.core.config import Settings
+    from service.replay import LocalBackend, ReplayOptions, replay
+
+    opts = ReplayOptions(split=split, depth=row.depth, method=row.method,  # type: ignore[arg-type]
+                         background="auto", config=config, progress=False, plots=plots,
+                         plot_frames=0, diagnosis=worst)
+    t0 = time.perf_counter()
+    res = replay(ds, LocalBackend(model, Settings(no_model=True)), opts)
+    wall = time.perf_counter() - t0
+    if res.metrics is None or res.errors is None:
+        raise SystemExit(f"real_bench: {ds.root} has no annotated frame in split {split!r}")
+    pictures = [p for p in res.plots if p.name.startswith("diag_")]
+    det_ms = [t.get("detector_total", t.get("total", 0.0)) for t in res.timings_ms]
+    return {
+        "label": row.label, "method": row.method, "depth": row.depth, "split": split,
+        **res.metrics.as_dict(),
+        "fp_causes": dict(res.errors.fp), "fn_causes": dict(res.errors.fn),
+        "ms_detector": float(np.mean(det_ms)) if det_ms else float("nan"),
+        "ms_client": float(np.mean([t["client"] for t in res.timings_ms])) if det_ms
+        else float("nan"),
+        "frames_replayed": len(res.frames), "failed": [f.frame for f in res.failed],
+        "worst_frames": res.diagnosed, "pictures": [_display_path(p) for p in pictures],
+        "per_frame": per_frame_rows(res).tolist(), "wall_s": wall,
+    }
+
+
+def table(title: str, records: dict[str, dict]) -> str:
+    fp_h = " | ".join(f"FP {c}" for c in FP_CAUSES)
+    fn_h = " | ".join(f"FN {c}" for c in FN_CAUSES)
+    n_c = len(FP_CAUSES) + len(FN_CAUSES)
+    lines = [f"**{title}**", "",
+             f"| method | MODA | MODP | precision | recall | FP | {fp_h} | FN | {fn_h} | "
+             "ms / frame set |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | " + "---: | " * n_c + "---: | ---: |"]
+    for r in records.values():
+        fp = " | ".join(str(r["fp_causes"][c]) for c in FP_CAUSES)
+        fn = " | ".join(str(r["fn_causes"][c]) for c in FN_CAUSES)
+        lines.append(f"| {r['label']} | {r['moda']:.1f} | {r['modp']:.1f} | "
+                     f"{r['precision']:.1f} | {r['recall']:.1f} | {r['fp']} | {fp} | "
+                     f"{r['fn']} | {fn} | {r['ms_detector']:.0f} |")
+    return "\n".join(lines)
+
+
+def interval_lines(records: dict[str, dict]) -> tuple[list[str], dict[str, list[float]]]:
+    """MODA differences with 95 % paired bootstrap intervals over the section's frames: the
+    site-trained row against cardboard and the shipped model, and shipped - cardboard."""
+    pairs = [("site", "cardboard"), ("site", "shipped"), ("shipped", "cardboard")]
+    lines, out = [], {}
+    for a, b in pairs:
+        if a in records and b in records:
+            c = paired_ci(records[a], records[b])["moda"]
+            out[f"{a}-{b}"] = [float(v) for v in c]
+            lines.append(f"- MODA {ROWS[a].label} - {ROWS[b].label}: **{_ci(c, '.2f')}** "
+                         f"(95 % paired bootstrap over {len(records[a]['per_frame'])} frames)")
+    return lines, out
+
+
+def _load_config(arg: str | None) -> dict:
+    if not arg:
+        return {}
+    p = Path(arg)
+    cfg = json.loads(p.read_text() if p.is_file() else arg)
+    if not isinstance(cfg, dict):
+        raise SystemExit("real_bench: --config must be a JSON object (or a file holding one)")
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sites", nargs="+", default=["terrace-dev", "multiviewx", "synthetic"],
+                    help="site names (terrace-dev, multiviewx, synthetic) or NAME=PATH")
+    ap.add_argument("--site-model", default=None, help="site-trained ONNX (its card JSON "
+                    "beside it): adds the site-trained row on the terrace test split")
+    ap.add_argument("--shipped-model", default=str(REPO / "models" / "dchm-depth.onnx"))
+    ap.add_argument("--config", default=None, help="DetectorConfig overrides: JSON text or a "
+                    "JSON file (default: none, the detector's defaults at run time)")
+    ap.add_argument("--worst", type=int, default=3, help="diagnosis pictures per row")
+    ap.add_argument("--out", default=str(REPO / "bench" / "results"))
+    ap.add_argument("--plots-dir", default=str(REPO / "out" / "real_bench"),
+                    help="folder for the diagnosis pictures (git-ignored by default)")
+    ap.add_argument("--synthetic-dir", default=str(REPO / "out" / f"scene-{SYNTHETIC_SEED}"),
+                    help="cache folder of the synthetic bench scene")
+    ap.add_argument("--synthetic-frames", type=int, default=20)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    log.setLevel(logging.INFO)
+
+    from service.runtime import load_model
+
+    config = _load_config(args.config)
+    effective = DetectorConfig.from_dict(config).to_dict()  # fails early on a bad field
+    shipped = load_model(Path(args.shipped_model))
+    site_model = None
+    if args.site_model:
+        p = Path(args.site_model)
+        if not p.is_file() or not p.with_suffix(".json").is_file():
+            raise SystemExit(f"real_bench: --site-model {p}: need the ONNX and its card "
+                             f"{p.with_suffix('.json').name} beside it")
+        site_model = load_model(p)
+    models = {"shipped": shipped, "site": site_model, None: None}
+    out, plots_root = Path(args.out), Path(args.plots_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_all = time.perf_counter()
+    parts: list[str] = []
+    record: dict[str, Any] = {
+        "command": "python bench/real_bench.py " + " ".join(argv if argv is not None
+                                                            else sys.argv[1:]),
+        "config_overrides": config, "detector_config": effective,
+        "shipped_model": _display_path(Path(args.shipped_model)),
+        "site_model": _display_path(Path(args.site_model)) if args.site_model else None,
+        "sites": {}}
+
+    for site in resolve_sites(args.sites, Path(args.synthetic_dir)):
+        if site.synthetic:
+            ensure_scene(site.root, args.synthetic_frames, SYNTHETIC_SEED, 960, 540)
+        elif not site.root.is_dir():
+            note = f"_{site.name}: skipped, {site.root} not found_"
+            print(note + "\n")
+            parts.append(note)
+            record["sites"][site.name] = {"skipped": str(site.root)}
+            continue
+        ds = Dataset.open(site.root, annotation_offset=site.annotation_offset)
+        sections = [("all", "all", ["footpoint", "cardboard", "shipped"])]
+        if site.test_section:
+            sections.append(("test", "test", ["cardboard", "shipped"]
+                             + (["site"] if site_model is not None else [])))
+        rec_site: dict[str, Any] = {"root": _display_path(site.root),
+                                    "annotation_offset": site.annotation_offset}
+        for sec, split, keys in sections:
+            recs: dict[str, dict] = {}
+            for k in keys:
+                row = ROWS[k]
+                label = f"{site.name} {sec}: {row.label}"
+                log.info("%s ...", label)
+                recs[k] = run_row(ds, split, row, models[row.model], config,
+                                  plots_root / site.name / sec / k, args.worst)
+                log.info("%s: MODA %.1f (%.0f s)", label, recs[k]["moda"], recs[k]["wall_s"])
+            r0 = next(iter(recs.values()))
+            what = ("all frames" if split == "all" else
+                    f"test split (frames {ds.split('test')[0]}-{ds.split('test')[-1]})")
+            title = (f"{site.name}: {what}, {r0['n_frames']} annotated frame sets scored of "
+                     f"{r0['frames_replayed']} replayed, {len(ds.calibration.names)} cameras "
+                     f"{ds.calibration.cameras[0].width}x{ds.calibration.cameras[0].height}")
+            text = table(title, recs)
+            ci_lines, ci = interval_lines(recs) if sec == "test" else ([], {})
+            if ci_lines:
+                text += "\n\n" + "\n".join(ci_lines)
+            pics = [f"- {r['label']}: worst frames {r['worst_frames']}" for r in recs.values()
+                    if r["worst_frames"]]
+            if pics:
+                text += ("\n\nDiagnosis pictures (" + _display_path(plots_root / site.name / sec)
+                         + "/<row>/diag_<frame>.png):\n" + "\n".join(pics))
+            print(text + "\n", flush=True)
+            parts.append(text)
+            rec_site[sec] = {"rows": recs, "moda_intervals": ci}
+        record["sites"][site.name] = rec_site
+
+    record["wall_s"] = time.perf_counter() - t_all
+    md = ("Real-footage bench (`" + record["command"] + "`), detector defaults of "
+          "`dchm.config.DetectorConfig()` at run time"
+          + (f" with overrides `{json.dumps(config)}`" if config else "") + ".\n\n"
+          + "\n\n".join(parts) + "\n")
+    (out / "real_bench.md").write_text(md)
+    (out / "real_bench.json").write_text(json.dumps(record, indent=1, default=str))
+    log.info("done in %.0f s; wrote %s", record["wall_s"], out / "real_bench.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
