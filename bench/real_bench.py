@@ -234,8 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     t_all = time.perf_counter()
     parts: list[str] = []
     record: dict[str, Any] = {
-        "command": "python bench/real_bench.py " + " ".join(argv if argv is not None
-                                                            else sys.argv[1:]),
+        "command": " ".join(["python bench/real_bench.py",
+                             *(argv if argv is not None else sys.argv[1:])]),
         "config_overrides": config, "detector_config": effective,
         "shipped_model": _display_path(Path(args.shipped_model)),
         "site_model": _display_path(Path(args.site_model)) if args.site_model else None,
