@@ -39,6 +39,8 @@ __all__ = [
     "PersonBoxDetector",
     "load_person_boxes",
     "decode",
+    "merge_boxes",
+    "tile_grid",
     "CARD_TASK",
     "DEFAULT_CONTRACT",
 ]
@@ -193,6 +195,102 @@ class PersonBoxDetector:
         num, scores, boxes, classes = self.session.run(self._outputs, {self.input_name: x})
         return decode(num, scores, boxes, classes, (H, W), score_threshold=thr,
                       person_class_id=self.person_class_id, where=self.path.name)
+
+    def detect_tiled(self, image: np.ndarray, *, grid: tuple[int, int] = (2, 2),
+                     overlap: float = 0.25, whole: bool = True,
+                     score_threshold: float | None = None,
+                     nms_iou: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+        """Person boxes from overlapping tiles (each resized to the network input), for
+        people that are small in the frame; same returns as :meth:`detect`.
+
+        grid: (columns, rows) of tiles covering the image, neighbours sharing ``overlap``
+        of a tile's width / height (in [0, 0.9]). whole: also run the whole image (for
+        people taller than a tile). The boxes of all runs, in image pixels, are merged
+        by :func:`merge_boxes` (NMS at ``nms_iou``; a box cut by an inner tile edge and
+        lying mostly inside a larger kept box is dropped).
+        """
+        thr = self.score_threshold if score_threshold is None else float(score_threshold)
+        image = _check_image(image)
+        H, W = image.shape[:2]
+        all_b, all_s, all_cut = [], [], []
+        if whole:
+            b, s = self.detect(image, score_threshold=thr)
+            all_b.append(b)
+            all_s.append(s)
+            all_cut.append(np.zeros(len(s), bool))
+        for x0, y0, x1, y1 in tile_grid((H, W), grid, overlap):
+            b, s = self.detect(image[y0:y1, x0:x1], score_threshold=thr)
+            b = b + np.array([x0, y0, x0, y0], np.float32)
+            tol = 1.0  # px: a box within this of an inner tile edge was cut by it
+            cut = (((b[:, 0] <= x0 + tol) & (x0 > 0)) | ((b[:, 2] >= x1 - tol) & (x1 < W))
+                   | ((b[:, 1] <= y0 + tol) & (y0 > 0)) | ((b[:, 3] >= y1 - tol) & (y1 < H)))
+            all_b.append(b)
+            all_s.append(s)
+            all_cut.append(cut)
+        return merge_boxes(np.concatenate(all_b), np.concatenate(all_s),
+                           np.concatenate(all_cut), nms_iou=nms_iou)
+
+
+def tile_grid(image_size: tuple[int, int], grid: tuple[int, int],
+              overlap: float) -> list[tuple[int, int, int, int]]:
+    """Tiles ``(x0, y0, x1, y1)`` (pixel edges) covering an (H, W) image with a
+    (columns, rows) grid, neighbours sharing ``overlap`` of a tile's size."""
+    H, W = image_size
+    cols, rows = (int(g) for g in grid)
+    if cols < 1 or rows < 1:
+        raise PersonBoxError(f"grid must be (columns, rows) >= 1, got {grid}")
+    if not 0.0 <= float(overlap) <= 0.9:
+        raise PersonBoxError(f"overlap must be in [0, 0.9], got {overlap}")
+
+    def spans(n: int, size: int) -> list[tuple[int, int]]:
+        t = size / (n - (n - 1) * overlap)
+        step = t * (1.0 - overlap)
+        return [(int(round(i * step)), size if i == n - 1 else int(round(i * step + t)))
+                for i in range(n)]
+
+    return [(x0, y0, x1, y1) for y0, y1 in spans(rows, H) for x0, x1 in spans(cols, W)]
+
+
+def merge_boxes(boxes: np.ndarray, scores: np.ndarray, cut: np.ndarray | None = None, *,
+                nms_iou: float = 0.5,
+                contained: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy NMS of (N, 4) x1 y1 x2 y2 boxes with (N,) scores, best first.
+
+    cut: (N,) bool, boxes cut by a tile edge: such a box is also dropped when
+    ``contained`` of its area lies inside a larger kept box (a part of a person whom
+    another run saw whole). Returns the kept (boxes, scores), by descending score.
+    """
+    boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
+    scores = np.asarray(scores, np.float32).reshape(-1)
+    cut = np.zeros(len(scores), bool) if cut is None else np.asarray(cut, bool)
+    order = np.argsort(-scores, kind="stable")
+    area = np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0,
+                                                                   None)
+    kept: list[int] = []
+    for i in order:
+        if kept:
+            k = np.asarray(kept)
+            lo = np.maximum(boxes[k, :2], boxes[i, :2])
+            hi = np.minimum(boxes[k, 2:], boxes[i, 2:])
+            inter = np.clip(hi - lo, 0, None).prod(axis=1)
+            union = area[k] + area[i] - inter
+            if np.any(inter >= nms_iou * np.maximum(union, 1e-9)):
+                continue
+        kept.append(int(i))
+    # a cut box mostly inside a larger kept box is a part of that person
+    keep = np.asarray(kept, np.int64)
+    if cut[keep].any():
+        drop = set()
+        for i in keep[cut[keep]]:
+            others = keep[(keep != i) & (area[keep] > area[i])]
+            if others.size:
+                lo = np.maximum(boxes[others, :2], boxes[i, :2])
+                hi = np.minimum(boxes[others, 2:], boxes[i, 2:])
+                inter = np.clip(hi - lo, 0, None).prod(axis=1)
+                if np.any(inter >= contained * max(area[i], 1e-9)):
+                    drop.add(int(i))
+        keep = np.asarray([i for i in keep if int(i) not in drop], np.int64)
+    return boxes[keep], scores[keep]
 
 
 def decode(num: np.ndarray, scores: np.ndarray, boxes: np.ndarray, classes: np.ndarray,

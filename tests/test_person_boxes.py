@@ -19,6 +19,8 @@ from dchm.person_boxes import (
     PersonBoxError,
     decode,
     load_person_boxes,
+    merge_boxes,
+    tile_grid,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -193,6 +195,53 @@ def test_load_person_boxes_finds_the_model_by_its_card(tmp_path: Path) -> None:
         load_person_boxes(folder)
     with pytest.raises(PersonBoxError, match="not found"):
         load_person_boxes(tmp_path / "nowhere")
+
+
+# -- tiles -----------------------------------------------------------------------------------
+def test_tile_grid_covers_an_asymmetric_image_with_overlap() -> None:
+    tiles = tile_grid((100, 300), (3, 2), 0.25)  # H=100, W=300, 3 columns, 2 rows
+    assert len(tiles) == 6
+    xs = sorted({(x0, x1) for x0, _, x1, _ in tiles})
+    ys = sorted({(y0, y1) for _, y0, _, y1 in tiles})
+    assert xs[0][0] == 0 and xs[-1][1] == 300 and ys[0][0] == 0 and ys[-1][1] == 100
+    # tile width t with 3t - 2 * 0.25t = 300: t = 120, step 90
+    assert xs == [(0, 120), (90, 210), (180, 300)]
+    assert ys == [(0, 57), (43, 100)]
+    assert tile_grid((10, 20), (1, 1), 0.5) == [(0, 0, 20, 10)]
+    with pytest.raises(PersonBoxError, match="grid"):
+        tile_grid((10, 20), (0, 1), 0.2)
+    with pytest.raises(PersonBoxError, match="overlap"):
+        tile_grid((10, 20), (2, 2), 0.95)
+
+
+def test_merge_boxes_nms_and_parts_cut_by_a_tile_edge() -> None:
+    boxes = np.array([[10, 10, 50, 110],    # a person, whole
+                      [12, 12, 52, 108],    # the same person from another run
+                      [10, 10, 50, 50],     # its upper part, cut by a tile edge
+                      [30, 40, 60, 100],    # a second person, partly behind the first
+                      [200, 0, 240, 90]], np.float32)
+    scores = np.array([0.9, 0.8, 0.85, 0.5, 0.4], np.float32)
+    cut = np.array([False, False, True, False, False])
+    b, s = merge_boxes(boxes, scores, cut)
+    np.testing.assert_allclose(s, [0.9, 0.5, 0.4])
+    np.testing.assert_allclose(b[1], boxes[3])  # not cut: kept although mostly inside
+    b, s = merge_boxes(boxes, scores)  # nothing cut: only NMS
+    np.testing.assert_allclose(s, [0.9, 0.85, 0.5, 0.4])
+    b, s = merge_boxes(np.zeros((0, 4)), np.zeros(0))
+    assert b.shape == (0, 4) and s.shape == (0,)
+
+
+def test_detect_tiled_maps_tile_boxes_to_the_image(tmp_path: Path) -> None:
+    rows = [((0.25, 0.25, 0.75, 0.75), 0.9, 1.0)]  # the middle of whatever it is shown
+    det = PersonBoxDetector(fake_ssd(tmp_path / "m.onnx", rows), score_threshold=0.5)
+    H, W = 100, 300
+    boxes, scores = det.detect_tiled(np.zeros((H, W, 3), np.uint8), grid=(3, 1),
+                                     overlap=0.0, whole=False)
+    np.testing.assert_allclose(boxes, [[25, 25, 75, 75], [125, 25, 175, 75],
+                                       [225, 25, 275, 75]], atol=1e-4)
+    assert scores.shape == (3,)
+    boxes, _ = det.detect_tiled(np.zeros((H, W, 3), np.uint8), grid=(3, 1), overlap=0.0)
+    assert len(boxes) == 4  # + the whole image's box (75, 25, 225, 75): IoU < 0.5 with each
 
 
 # -- the shipped model -----------------------------------------------------------------------
