@@ -34,10 +34,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from dchm.datasets import Dataset  # noqa: E402
+from dchm.geometry import ground_points  # noqa: E402
 from dchm.person_boxes import load_person_boxes  # noqa: E402
 
 SCORES = (0.2, 0.3, 0.5)
 IOUS = (0.3, 0.5)
+#: score threshold of the diagnostics (the runtime's default)
+DIAG_SCORE = 0.3
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -64,6 +67,38 @@ def match_count(det: np.ndarray, gt: np.ndarray, thr: float) -> int:
     return n
 
 
+def diagnose(boxes: np.ndarray, gt: np.ndarray, cam, ground) -> dict[str, int]:
+    """Why precision and recall are what they are (IoU >= 0.3, not one-to-one):
+
+    ``stray``: boxes overlapping no annotated box; ``stray_outside``: of those, boxes whose
+    bottom centre lands on the ground outside the annotated area (+0.5 m) or nowhere (so
+    likely unannotated people, not false alarms); ``occluded`` / ``open``: annotated boxes
+    with more than 30 % of their area behind a nearer annotated box (lower bottom edge) or
+    not, and ``*_found``: those overlapped by a box.
+    """
+    m = iou_matrix(boxes, gt) if len(boxes) and len(gt) else np.zeros((len(boxes), len(gt)))
+    stray = boxes[(m.max(axis=1) if len(gt) else np.zeros(len(boxes))) < 0.3]
+    out = {"stray": len(stray), "stray_outside": 0}
+    if len(stray):
+        uv = np.stack([(stray[:, 0] + stray[:, 2]) / 2, stray[:, 3]], 1).astype(np.float64)
+        pts, d = ground_points(uv, cam)
+        out["stray_outside"] = int((~(np.isfinite(d) & ground.contains(pts[:, :2],
+                                                                       margin=0.5))).sum())
+    occluded = np.zeros(len(gt), bool)
+    if len(gt):
+        area = (gt[:, 2] - gt[:, 0]) * (gt[:, 3] - gt[:, 1])
+        lo = np.maximum(gt[:, None, :2], gt[None, :, :2])
+        hi = np.minimum(gt[:, None, 2:], gt[None, :, 2:])
+        inter = np.clip(hi - lo, 0, None).prod(axis=2)
+        np.fill_diagonal(inter, 0)
+        nearer = gt[None, :, 3] > gt[:, None, 3]
+        occluded = ((inter * nearer) / area[:, None]).max(axis=1) > 0.3
+    found = m.max(axis=0) >= 0.3 if len(boxes) else np.zeros(len(gt), bool)
+    out.update(occluded=int(occluded.sum()), occluded_found=int((found & occluded).sum()),
+               open=int((~occluded).sum()), open_found=int((found & ~occluded).sum()))
+    return out
+
+
 def gt_boxes(ds: Dataset, frame: int, cam: str, shape: tuple[int, int]) -> np.ndarray:
     H, W = shape
     b = ds.ground_truth(frame).boxes[cam]
@@ -79,6 +114,7 @@ def run_site(name: str, ds: Dataset, det, modes: dict, stride: int) -> dict:
     counts = {m: {"gt": 0, **{f"det@{s}": 0 for s in SCORES},
                   **{f"tp@{s}@{t}": 0 for s in SCORES for t in IOUS}} for m in modes}
     times: dict[str, list[float]] = {m: [] for m in modes}
+    diag: dict[str, dict[str, int]] = {m: {} for m in modes}
     gt_heights: list[float] = []
     shape = None
     for f in frames:
@@ -94,6 +130,10 @@ def run_site(name: str, ds: Dataset, det, modes: dict, stride: int) -> dict:
                 times[m].append(time.perf_counter() - t0)
                 k = counts[m]
                 k["gt"] += len(gt)
+                d = diagnose(boxes[scores >= DIAG_SCORE], gt, ds.calibration.camera(c),
+                             ds.calibration.ground)
+                for key, v in d.items():
+                    diag[m][key] = diag[m].get(key, 0) + v
                 for s in SCORES:
                     keep = scores >= s
                     k[f"det@{s}"] += int(keep.sum())
@@ -117,7 +157,7 @@ def run_site(name: str, ds: Dataset, det, modes: dict, stride: int) -> dict:
         ts = np.asarray(times[m]) * 1000
         out["modes"][m] = {"ms_per_image_median": float(np.median(ts)),
                            "ms_per_image_p90": float(np.percentile(ts, 90)),
-                           "metrics": rows}
+                           "metrics": rows, f"diagnostics@score>={DIAG_SCORE}": diag[m]}
     return out
 
 
@@ -145,6 +185,18 @@ def table(results: list[dict]) -> str:
                              f"{100 * b['recall']:.1f} | {100 * b['precision']:.1f} | "
                              f"{a['detections'] / r['images']:.2f} | "
                              f"{v['ms_per_image_median']:.0f} |")
+    lines += ["", f"Diagnostics at score >= {DIAG_SCORE} (IoU >= 0.3, not one-to-one): "
+              "boxes on no annotated box (of which standing outside the annotated area), "
+              "and recall of annotated boxes that are open / >30 % behind a nearer one.", "",
+              "| site | mode | stray boxes | of which outside area | recall open | "
+              "recall occluded |", "| --- | --- | ---: | ---: | ---: | ---: |"]
+    for r in results:
+        for m, v in r["modes"].items():
+            d = v[f"diagnostics@score>={DIAG_SCORE}"]
+            lines.append(f"| {r['site']} | {m} | {d['stray']} | {d['stray_outside']} | "
+                         f"{100 * d['open_found'] / max(d['open'], 1):.1f} ({d['open']}) | "
+                         f"{100 * d['occluded_found'] / max(d['occluded'], 1):.1f} "
+                         f"({d['occluded']}) |")
     return "\n".join(lines)
 
 

@@ -104,7 +104,8 @@ class PersonBoxDetector:
         :data:`DEFAULT_CONTRACT`); its ``sha256``, when present, must match the file.
     score_threshold: keep boxes with score >= this, in [0, 1]. 0.3 by default; see the
         card's ``measured`` section for recall / precision per threshold.
-    threads: onnxruntime intra-op threads (the rest of the detector uses 2 as well).
+    threads: onnxruntime intra-op threads. 1 by default: on the shared 2-core CPU, 2 threads
+        were twice as slow (47 against 18 ms per image, p50, under load).
     card: the card as a dict, instead of reading ``<stem>.json``.
 
     Raises :class:`PersonBoxError` when the file is missing, not loadable ONNX, does not
@@ -112,7 +113,7 @@ class PersonBoxDetector:
     """
 
     def __init__(self, model_path: str | Path, *, score_threshold: float = 0.3,
-                 threads: int = 2, card: Mapping[str, Any] | None = None) -> None:
+                 threads: int = 1, card: Mapping[str, Any] | None = None) -> None:
         import onnxruntime as ort
 
         path = Path(model_path)
