@@ -28,6 +28,8 @@ __all__ = [
     "MatchingConfig",
     "ClusteringConfig",
     "FootpointConfig",
+    "PlausibilityConfig",
+    "NoisyFootageConfig",
     "DetectorConfig",
 ]
 
@@ -66,13 +68,25 @@ class SegmentationConfig:
 
     kind: ``"background"`` (default, no weights), ``"onnx"`` (YOLO-seg export) or
         ``"given"`` (masks supplied with the request / read from a dataset).
-    bg_method: background model learned online when no empty frames are given:
-        ``"median"`` (running median of the last ``bg_history`` frames) or ``"mog2"``.
-    bg_history: frames in the running median / MOG2 history.
-    bg_update_every: recompute the running median every this many frames (cameras are
-        staggered, so one frame set refreshes about ``cameras / bg_update_every`` medians).
+    bg_method: the online background model: ``"median"`` (median of a time window of
+        samples, :class:`dchm.segmentation.BackgroundSegmenter`) or ``"mog2"`` (OpenCV).
+    bg_history: samples in the window (MOG2: its history, frames).
+    bg_sample_every: one sample is taken every this many frames, so the window spans
+        ``bg_history * bg_sample_every`` frames (100 by default: at 1 frame set / s, light
+        that changes over minutes is followed, a person standing for a minute is not learned).
+    bg_update_every: recompute the median every this many frames (cameras are staggered).
+    bg_adapt: backgrounds given at registration (empty frames, a median of footage) only
+        seed the window, which goes on learning from the stream; off = frozen.
+    bg_mask_dilation: pixels of the people found in a frame, dilated by this radius
+        (pixels at processing resolution), are kept out of its sample (selective update).
+    bg_max_masked: a pixel kept out of more than this many samples in a row is learned all
+        the same (15 samples = 60 frames by default: a person standing for a minute at
+        1 frame set / s stays foreground; a changed wall does not stay for ever).
     fg_threshold: colour distance ``|I - B|`` (RGB, 0-255 units, after gain correction)
         above which a pixel is a foreground candidate.
+    noise_k: the threshold also grows to this many times the frame's median colour distance
+        to the background (its noise floor: sensor noise, JPEG, light drift), so that real
+        cameras are judged against their own noise; 0 = fixed threshold only.
     gain_correction: divide each frame by its median brightness ratio to the background
         (automatic exposure shifts whole frames).
     shadow_chroma: chromaticity distortion (``|I - a B| / |B|``, unitless) below which a
@@ -88,9 +102,14 @@ class SegmentationConfig:
 
     kind: Literal["background", "onnx", "given"] = "background"
     bg_method: Literal["median", "mog2"] = "median"
-    bg_history: int = 15
-    bg_update_every: int = 10
+    bg_history: int = 25
+    bg_sample_every: int = 4
+    bg_update_every: int = 8
+    bg_adapt: bool = True
+    bg_mask_dilation: int = 3
+    bg_max_masked: int = 15
     fg_threshold: float = 15.0
+    noise_k: float = 2.5
     gain_correction: bool = True
     shadow_chroma: float = 0.03
     shadow_low: float = 0.4
@@ -108,13 +127,20 @@ class SegmentationConfig:
         _choice(self, "bg_method", ("median", "mog2"))
         _num(self, "bg_history", 1, integer=True)
         _num(self, "bg_update_every", 1, integer=True)
+        _num(self, "bg_sample_every", 1, integer=True)
+        _num(self, "bg_mask_dilation", 0, 50, integer=True)
+        _num(self, "bg_max_masked", 0, 65535, integer=True)
+        if not isinstance(self.bg_adapt, bool):
+            raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "
+                              f"{self.bg_adapt!r}")
         _num(self, "fg_threshold", 0, 442, lo_open=True)
+        _num(self, "noise_k", 0, 100)
         if not isinstance(self.gain_correction, bool):
             raise ConfigError(f"SegmentationConfig.gain_correction: expected a bool, got "
                               f"{self.gain_correction!r}")
         _num(self, "shadow_chroma", 0, 1)
         _num(self, "shadow_low", 0, 1)
-        _num(self, "shadow_high", 0, 1)
+        _num(self, "shadow_high", 0, 10)
         if self.shadow_low > self.shadow_high:
             raise ConfigError("SegmentationConfig.shadow_low: must be <= shadow_high, got "
                               f"{self.shadow_low} > {self.shadow_high}")
@@ -202,6 +228,7 @@ class FusionConfig:
     filter_dilation: int = 0
     max_rejections: int = 0
     confirm_weight: float = 0.5
+    min_confirmations: int = 0
     min_height: float = -0.2
     max_height: float = 2.3
     max_depth: float = 100.0
@@ -212,6 +239,7 @@ class FusionConfig:
         _num(self, "filter_dilation", 0, 100, integer=True)
         _num(self, "max_rejections", 0, integer=True)
         _num(self, "confirm_weight", 0, 10)
+        _num(self, "min_confirmations", 0, 64, integer=True)
         _num(self, "min_height")
         _num(self, "max_height")
         if self.min_height >= self.max_height:
@@ -288,6 +316,96 @@ class ClusteringConfig:
 
 
 @dataclass(frozen=True)
+class PlausibilityConfig:
+    """What can be a person, judged with the calibration (:mod:`dchm.plausibility`; our
+    addition for real footage, not in the paper).
+
+    blob_filter: drop segmented blobs that cannot be people (foot ray misses the ground, foot
+        far outside the area, metric height or width impossible); never applied to masks
+        handed in with a frame set.
+    min_height, max_height: metric height range of a blob stood upright at its foot point,
+        metres (a floor patch is a few decimetres tall; merged people are wide, not tall).
+    min_width: narrowest blob at its foot's distance, metres.
+    foot_margin: a blob's foot may lie this far outside the ground area, metres.
+    view_support: drop a detection confirmed by fewer views than ``min_views`` (or than see
+        its spot, when fewer do): the ghost of one view's false foreground.
+    min_views: views that must confirm a detection (unitless).
+    support: what confirms: ``"foreground"`` (the view shows foreground on the person axis
+        at the spot) or ``"points"`` (the view gave the detection points of its own).
+    support_dilation: foreground dilation of that test, pixels at processing resolution.
+    support_min_hits: of the axis points at 0.3 / 0.9 / 1.5 m, how many must land on a view's
+        foreground for it to confirm (1-3).
+    """
+
+    blob_filter: bool = False
+    min_height: float = 0.8
+    max_height: float = 3.5
+    min_width: float = 0.1
+    foot_margin: float = 1.0
+    view_support: bool = False
+    min_views: int = 2
+    support: Literal["foreground", "points"] = "foreground"
+    support_dilation: int = 2
+    support_min_hits: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("blob_filter", "view_support"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"PlausibilityConfig.{name}: expected a bool, got "
+                                  f"{getattr(self, name)!r}")
+        _num(self, "min_height", 0, 10)
+        _num(self, "max_height", 0, 20, lo_open=True)
+        if self.min_height >= self.max_height:
+            raise ConfigError("PlausibilityConfig.min_height: must be < max_height, got "
+                              f"{self.min_height} >= {self.max_height}")
+        _num(self, "min_width", 0, 10)
+        _num(self, "foot_margin", 0, 1000)
+        _num(self, "min_views", 1, 64, integer=True)
+        _choice(self, "support", ("foreground", "points"))
+        _num(self, "support_dilation", 0, 50, integer=True)
+        _num(self, "support_min_hits", 1, 3, integer=True)
+
+
+@dataclass(frozen=True)
+class NoisyFootageConfig:
+    """Stricter fusion for noisy real footage, switched on per site without labels (our
+    addition, not in the paper).
+
+    On real cameras (sensor noise, JPEG, light that drifts, reflections) false foreground
+    is common, and a point that other views do not confirm is more often a ghost than a
+    person hidden by a lamp post; on clean renders the reverse holds. The site tells which
+    it is by its own frames: the background model's noise floor (median colour distance of
+    a frame to its background, 0-255 RGB units; about 1 on renders, 5-15 on real 360x288
+    JPEG footage).
+
+    mode: ``"auto"`` (strict when the median noise floor over the cameras exceeds
+        ``noise_level``), ``"on"`` or ``"off"``.
+    noise_level: the noise floor above which ``auto`` is strict (RGB units).
+    min_confirmations, confirm_weight, filter_dilation: the fusion filter then used
+        (:class:`FusionConfig` fields of the same names).
+    min_confidence, nms_radius: the clustering thresholds then used
+        (:class:`ClusteringConfig` fields of the same names).
+    """
+
+    mode: Literal["auto", "on", "off"] = "auto"
+    noise_level: float = 3.0
+    min_confirmations: int = 1
+    confirm_weight: float = 0.0
+    filter_dilation: int = 3
+    min_confidence: float = 0.2
+    nms_radius: float = 0.7
+
+    def __post_init__(self) -> None:
+        _choice(self, "mode", ("auto", "on", "off"))
+        _num(self, "noise_level", 0, 442)
+        _num(self, "min_confirmations", 0, 64, integer=True)
+        _num(self, "confirm_weight", 0, 10)
+        _num(self, "filter_dilation", 0, 100, integer=True)
+        _num(self, "min_confidence", 0)
+        _num(self, "nms_radius", 0)
+
+
+@dataclass(frozen=True)
 class FootpointConfig:
     """The foot-point baseline.
 
@@ -314,6 +432,8 @@ _SECTIONS: dict[str, type] = {
     "matching": MatchingConfig,
     "clustering": ClusteringConfig,
     "footpoint": FootpointConfig,
+    "plausibility": PlausibilityConfig,
+    "noisy": NoisyFootageConfig,
 }
 
 
@@ -332,6 +452,8 @@ class DetectorConfig:
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     footpoint: FootpointConfig = field(default_factory=FootpointConfig)
+    plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)
+    noisy: NoisyFootageConfig = field(default_factory=NoisyFootageConfig)
 
     def __post_init__(self) -> None:
         _choice(self, "method", ("dchm", "footpoint"))

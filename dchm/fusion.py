@@ -14,7 +14,7 @@ from .calibration import Camera
 from .geometry import backproject, project
 
 __all__ = ["Gaussians", "backproject_foreground", "foreground_filter", "foreground_votes",
-           "height_filter"]
+           "ground_coverage", "height_filter"]
 
 
 @dataclass
@@ -145,9 +145,32 @@ def foreground_votes(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence
     return rejections, confirmations
 
 
+def ground_coverage(g: Gaussians, cams: Sequence[Camera]) -> np.ndarray:
+    """(N,) int: how many views other than its source see the ground spot under each
+    Gaussian (its (x, y, 0) projects inside that image, in front of the camera).
+
+    A point whose spot some other camera covers could have been confirmed there; one no
+    other camera covers never can (the edge of coverage).
+    """
+    n = len(g)
+    out = np.zeros(n, np.int32)
+    if n == 0:
+        return out
+    foot = np.concatenate([g.means[:, :2], np.zeros((n, 1))], axis=1)
+    for j, cam in enumerate(cams):
+        other = g.view != j
+        uv, z = project(foot[other], cam)
+        ok = (z > 0) & np.isfinite(uv).all(axis=1)
+        ok &= (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (
+            uv[:, 1] < cam.height)
+        out[np.nonzero(other)[0][ok]] += 1
+    return out
+
+
 def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence[np.ndarray],
                       *, dilation: int = 0, max_rejections: int = 0,
-                      confirm_weight: float = 0.0) -> np.ndarray:
+                      confirm_weight: float = 0.0, min_confirmations: int = 0,
+                      unseen_ok: np.ndarray | None = None) -> np.ndarray:
     """Cross-view foreground filter (DESIGN.md step 5).
 
     Views reject or confirm each Gaussian as :func:`foreground_votes` counts them. A point
@@ -165,6 +188,10 @@ def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequenc
     confirm_weight: each view that sees the point on its foreground excuses this many
         rejections (static occluders, lamp posts or awnings, hide people from some views,
         which then "see" background there); 0 is the paper's rule.
+    min_confirmations: a point that other views see must also land on foreground in at
+        least this many of them (or in all that see it, when fewer do): ghosts from false
+        foreground in one view find no support (0 = off). A point no other view sees is kept,
+        unless ``unseen_ok`` ((N,) bool) says otherwise for it.
 
     Returns
     -------
@@ -173,4 +200,11 @@ def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequenc
     if len(g) == 0:
         return np.zeros(0, bool)
     rejections, confirmations = foreground_votes(g, cams, foregrounds, dilation=dilation)
-    return rejections <= max_rejections + confirm_weight * confirmations
+    keep = rejections <= max_rejections + confirm_weight * confirmations
+    if min_confirmations > 0:
+        seen = rejections + confirmations
+        need = np.minimum(min_confirmations, seen)
+        if unseen_ok is not None:
+            need = np.where(seen == 0, np.where(unseen_ok, 0, min_confirmations), need)
+        keep &= confirmations >= need
+    return keep

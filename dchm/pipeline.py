@@ -20,6 +20,7 @@ cardboard depth agrees better with the other views (``config.depth.consistency_g
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Mapping
@@ -35,7 +36,7 @@ from .clustering import (
     crop_to_area,
     ground_nms,
 )
-from .config import DetectorConfig
+from .config import ClusteringConfig, DetectorConfig, FusionConfig
 from .consistency import GateStats, select_consistent_depth
 from .depth import (
     CardboardDepth,
@@ -48,10 +49,18 @@ from .depth import (
     view_cardboard,
 )
 from .footpoint import cluster_foot_points, foot_points
-from .fusion import Gaussians, backproject_foreground, foreground_filter, height_filter
+from .fusion import (
+    Gaussians,
+    backproject_foreground,
+    foreground_filter,
+    ground_coverage,
+    height_filter,
+)
 from .geometry import ground_depth_map
 from .matching import match_labels
+from .plausibility import plausible_blobs, view_support
 from .segmentation import (
+    BackgroundSegmenter,
     GivenSegmenter,
     SegmentationError,
     Segmenter,
@@ -125,6 +134,8 @@ class Detector:
         self.calibration = calibration
         self.config = config or DetectorConfig()
         self.segmenter: Segmenter = segmenter or make_segmenter(self.config.segmentation)
+        if isinstance(self.segmenter, BackgroundSegmenter):
+            self.segmenter.auto_observe = False   # detect() observes with its final masks
         self.depth: DepthProvider = depth or make_depth(self.config.depth)
         fcfg, mcfg = self.config.fusion, self.config.matching
         self.cameras: list[Camera] = []        # processing resolution
@@ -257,6 +268,17 @@ class Detector:
 
         t = time.perf_counter()
         labels = self.segment(small, masks)
+        pc = cfg.plausibility
+        own = masks is None and not isinstance(self.segmenter, GivenSegmenter)
+        if pc.blob_filter and own:
+            labels = [plausible_blobs(lab, cam, self.calibration.ground,
+                                      min_height=pc.min_height, max_height=pc.max_height,
+                                      min_width=pc.min_width, foot_margin=pc.foot_margin)[0]
+                      for lab, cam in zip(labels, self.cameras, strict=True)]
+        if own and isinstance(self.segmenter, BackgroundSegmenter):
+            # the background learns the frame, minus the people (selective update)
+            for lab, cam in zip(labels, self.cameras, strict=True):
+                self.segmenter.observe(small[cam.name], cam.name, lab)
         tm["segment"] = _ms(t)
         names = self.names
 
@@ -300,9 +322,13 @@ class Detector:
         tm["backproject"] = _ms(t)
 
         t = time.perf_counter()
+        fc, cc = self.effective_filters()
         keep = foreground_filter(g, self.cameras, labels, dilation=fc.filter_dilation,
                                  max_rejections=fc.max_rejections,
-                                 confirm_weight=fc.confirm_weight)
+                                 confirm_weight=fc.confirm_weight,
+                                 min_confirmations=fc.min_confirmations,
+                                 unseen_ok=(ground_coverage(g, self.cameras) == 0
+                                            if fc.min_confirmations > 0 else None))
         g = g.subset(keep)
         tm["filter"] = _ms(t)
 
@@ -313,7 +339,7 @@ class Detector:
         tm["match"] = _ms(t)
 
         t = time.perf_counter()
-        dets = self._cluster(g, ids)
+        dets = self._cluster(g, ids, labels, cc)
         tm["cluster"] = _ms(t)
         tm["total"] = _ms(t_all)
         return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)), switched)
@@ -342,8 +368,32 @@ class Detector:
                                        margin=self.config.depth.gate_margin,
                                        stride=self.config.fusion.stride)
 
-    def _cluster(self, g: Gaussians, ids: np.ndarray) -> list[Detection]:
-        cc = self.config.clustering
+    @property
+    def noisy(self) -> bool:
+        """Whether the stricter filters for noisy real footage are in force
+        (``config.noisy``: on, off, or auto from the background model's noise floor)."""
+        nc = self.config.noisy
+        if nc.mode != "auto":
+            return nc.mode == "on"
+        level = (self.segmenter.noise_floor()
+                 if isinstance(self.segmenter, BackgroundSegmenter) else float("nan"))
+        return bool(np.isfinite(level) and level > nc.noise_level)
+
+    def effective_filters(self) -> tuple[FusionConfig, ClusteringConfig]:
+        """The fusion and clustering settings this frame set uses: the configured ones, or
+        with ``config.noisy``'s stricter values when :attr:`noisy`."""
+        fc, cc, nc = self.config.fusion, self.config.clustering, self.config.noisy
+        if not self.noisy:
+            return fc, cc
+        return (dataclasses.replace(fc, min_confirmations=nc.min_confirmations,
+                                    confirm_weight=nc.confirm_weight,
+                                    filter_dilation=nc.filter_dilation),
+                dataclasses.replace(cc, min_confidence=nc.min_confidence,
+                                    nms_radius=nc.nms_radius))
+
+    def _cluster(self, g: Gaussians, ids: np.ndarray, labels: list[np.ndarray],
+                 cc: ClusteringConfig | None = None) -> list[Detection]:
+        cc = cc or self.config.clustering
         xy = g.means[:, :2]
         clusters = cluster_by_id(xy, ids, cc)
         if not clusters:
@@ -352,6 +402,19 @@ class Detector:
         centres = np.stack([c.centre for c in clusters])
         ok = conf >= cc.min_confidence
         ok &= crop_to_area(centres, self.calibration.ground, cc.ground_margin)
+        pc = self.config.plausibility
+        if pc.view_support and ok.any():
+            idx = np.nonzero(ok)[0]
+            seen, confirmed = view_support(centres[idx], self.cameras, labels,
+                                           dilation=pc.support_dilation,
+                                           min_hits=pc.support_min_hits)
+            if pc.support == "points":
+                # views that gave the cluster points of their own, not just foreground
+                V = len(self.cameras)
+                confirmed = np.array([int((np.bincount(g.view[clusters[i].members],
+                                                       minlength=V) >= cc.min_samples).sum())
+                                      for i in idx])
+            ok[idx] = confirmed >= np.minimum(pc.min_views, seen)
         idx = np.nonzero(ok)[0]
         keep = idx[ground_nms(centres[idx], conf[idx], cc.nms_radius)]
         names = self.names

@@ -15,6 +15,7 @@ with ``image`` a (H, W, 3) uint8 RGB view and ``labels`` a (H, W) int32 instance
 from __future__ import annotations
 
 import logging
+import threading
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ __all__ = [
     "letterbox",
     "nms",
     "components",
+    "noise_floor",
     "make_segmenter",
 ]
 
@@ -80,42 +82,65 @@ def components(foreground: np.ndarray, min_area_px: int = 0) -> np.ndarray:
 
 # -- background model ---------------------------------------------------------------------
 class BackgroundSegmenter:
-    """Background subtraction with shadow suppression, per camera.
+    """Background subtraction with shadow suppression, per camera, learned from the stream.
 
-    Fit with empty frames (``fit({name: RGB or [RGB, ...]})``, a stack is reduced to its
-    per-pixel median) or let it learn online: with no fitted background, every
-    :meth:`segment` call first feeds :meth:`update` (running median of the last
-    ``bg_history`` frames, or OpenCV MOG2 when ``bg_method="mog2"``).
+    The model of each camera is the per-pixel median of a time window: ``bg_history``
+    samples, one taken every ``bg_sample_every`` frames (so the window spans
+    ``bg_history * bg_sample_every`` frames; light that drifts over minutes is followed,
+    people who walk through vanish), recomputed every ``bg_update_every`` frames.
+
+    * **Seeding.** ``fit({name: RGB or [RGB, ...]})`` (empty frames, or a median of footage;
+      a stack is reduced to its per-pixel median) fills the window with that image. With
+      ``bg_adapt`` the window then keeps learning from the frames it is shown; without, a
+      fitted camera is frozen. An unfitted camera starts from its first frame.
+    * **Selective update.** :meth:`observe` pushes a sample with the pixels of the people
+      found in it (dilated by ``bg_mask_dilation``) replaced by the current background, so a
+      person who stands still for long is not learned into the background. What was judged
+      not a person (a lit floor patch, a wall, see :mod:`dchm.plausibility`) is learned, and
+      so is a pixel kept out of more than ``bg_max_masked`` samples in a row.
+      The :class:`~dchm.pipeline.Detector` calls it with its final masks; used on its own,
+      :meth:`segment` observes with its own foreground (``auto_observe``).
 
     The model is kept at the resolution it was given and resized (and cached) to the size of
     the frames it is asked to segment.
 
     Foreground test per pixel, after dividing the frame by its gain (median brightness ratio
-    to the background): candidate if ``|I - B| > fg_threshold``; a candidate is a shadow
-    (background) when its chromaticity distortion ``|I - a B| / |B|`` is below
-    ``shadow_chroma`` and its brightness ratio ``a = I.B / B.B`` lies in
+    to the background): candidate if ``|I - B|`` exceeds the threshold (``fg_threshold``, or
+    ``noise_k`` times the frame's median difference when larger); a candidate is a shadow
+    or a change of light (background) when its chromaticity distortion ``|I - a B| / |B|`` is
+    below ``shadow_chroma`` and its brightness ratio ``a = I.B / B.B`` lies in
     ``[shadow_low, shadow_high]``. Darker than ``shadow_low`` (dark clothing) stays.
     """
 
-    def __init__(self, config: SegmentationConfig | None = None) -> None:
+    def __init__(self, config: SegmentationConfig | None = None, *,
+                 auto_observe: bool = True) -> None:
         self.config = config or SegmentationConfig()
-        self._bg: dict[str, np.ndarray] = {}            # float32 (H, W, 3) as fitted
+        self.auto_observe = auto_observe
+        self._bg: dict[str, np.ndarray] = {}            # float32 (H, W, 3), the model
         self._bg_sized: dict[tuple[str, int, int], _BgStats] = {}
         self._history: dict[str, deque[np.ndarray]] = {}
+        self._frames_seen: dict[str, int] = {}
         self._since_update: dict[str, int] = {}
+        self._masked_run: dict[str, np.ndarray] = {}    # consecutive samples kept out
         self._mog: dict[str, cv2.BackgroundSubtractor] = {}
+        self._lock = threading.Lock()    # concurrent frame sets of one scene
+        self._noise: dict[str, float] = {}     # running noise floor per camera
         self.fitted: set[str] = set()
 
     # model -----------------------------------------------------------------------------
     def fit(self, backgrounds: Mapping[str, np.ndarray | Sequence[np.ndarray]]
             ) -> BackgroundSegmenter:
-        """Set the background of each named camera from one empty frame (H, W, 3) uint8 RGB
-        or several (a sequence or (T, H, W, 3) stack; per-pixel median). Returns self."""
+        """Seed the background of each named camera from one frame (H, W, 3) uint8 RGB or
+        several (a sequence or (T, H, W, 3) stack; per-pixel median). Returns self."""
         for name, bg in backgrounds.items():
             arr = np.asarray(bg)
             if arr.ndim == 4:
                 arr = np.median(arr, axis=0).astype(np.uint8)
-            self.set_background(name, _check_rgb(arr, f"background {name!r}"))
+            arr = _check_rgb(arr, f"background {name!r}")
+            self.set_background(name, arr)
+            self._history[name] = deque([arr] * self.config.bg_history,
+                                        maxlen=self.config.bg_history)
+            self._frames_seen[name] = 0
             self.fitted.add(name)
         return self
 
@@ -143,14 +168,28 @@ class BackgroundSegmenter:
             self._bg_sized[key] = _bg_stats(bg)
         return self._bg_sized[key]
 
-    def update(self, frame: np.ndarray, camera_name: str) -> None:
-        """Feed one frame of camera ``camera_name`` to its online background model.
+    def learns(self, camera_name: str) -> bool:
+        """Whether camera ``camera_name``'s model still learns from frames."""
+        return camera_name not in self.fitted or self.config.bg_adapt
 
-        Fitted cameras (from empty frames) are left alone."""
-        if camera_name in self.fitted:
+    def observe(self, frame: np.ndarray, camera_name: str,
+                foreground: np.ndarray | None = None) -> None:
+        """Feed one frame (H, W, 3) uint8 RGB to camera ``camera_name``'s online model.
+
+        foreground: optional (h, w) bool or labels (> 0) of the people found in the frame
+        (any size; resized): those pixels, dilated by ``bg_mask_dilation``, take the
+        current background's values in the sample, so people are not learned.
+        Frozen (fitted, ``bg_adapt`` off) cameras are left alone.
+        """
+        if not self.learns(camera_name):
             return
-        cfg = self.config
         frame = _check_rgb(frame, f"frame {camera_name!r}")
+        with self._lock:
+            self._observe(frame, camera_name, foreground)
+
+    def _observe(self, frame: np.ndarray, camera_name: str,
+                 foreground: np.ndarray | None) -> None:
+        cfg = self.config
         if cfg.bg_method == "mog2":
             mog = self._mog.get(camera_name)
             if mog is None:
@@ -158,37 +197,92 @@ class BackgroundSegmenter:
                                                          detectShadows=True)
                 self._mog[camera_name] = mog
             mog.apply(frame)
-            self._bg[camera_name] = mog.getBackgroundImage().astype(np.float32)
-            self._bg_sized = {k: v for k, v in self._bg_sized.items() if k[0] != camera_name}
+            self.set_background(camera_name, mog.getBackgroundImage())
             return
-        hist = self._history.setdefault(camera_name, deque(maxlen=cfg.bg_history))
-        hist.append(frame)
-        if camera_name not in self._since_update:
-            # stagger the cameras' median refreshes so a frame set pays for few of them
+        seen = self._frames_seen.get(camera_name, 0)
+        self._frames_seen[camera_name] = seen + 1
+        hist = self._history.get(camera_name)
+        if hist is None or camera_name not in self._bg:
+            self._history[camera_name] = deque([frame], maxlen=cfg.bg_history)
+            self.set_background(camera_name, frame)
             self._since_update[camera_name] = -(len(self._since_update) % cfg.bg_update_every)
-        n = self._since_update[camera_name] + 1
-        if n >= cfg.bg_update_every or camera_name not in self._bg:
-            shapes = {h.shape for h in hist}
-            if len(shapes) > 1:  # a resized stream: restart the history
-                hist.clear()
-                hist.append(frame)
+            return
+        if seen % cfg.bg_sample_every:
+            return
+        sample = frame
+        if hist and hist[-1].shape != frame.shape:
+            # seeded at another size (full-size empty frames, frames at processing size), or
+            # a resized stream: the window moves to the size of the frames it now sees
+            h, w = frame.shape[:2]
+            for i in range(len(hist)):
+                hist[i] = cv2.resize(hist[i], (w, h), interpolation=cv2.INTER_AREA)
+            self.set_background(camera_name,
+                                cv2.resize(self._bg[camera_name], (w, h),
+                                           interpolation=cv2.INTER_AREA))
+            self._masked_run.pop(camera_name, None)
+        if foreground is not None and camera_name in self._bg:
+            fg = np.asarray(foreground)
+            if fg.shape != frame.shape[:2]:
+                fg = cv2.resize(fg.astype(np.uint8), (frame.shape[1], frame.shape[0]),
+                                interpolation=cv2.INTER_NEAREST)
+            fg = fg > 0
+            if cfg.bg_mask_dilation > 0 and fg.any():
+                fg = cv2.dilate(fg.astype(np.uint8), _disk(cfg.bg_mask_dilation)) > 0
+            # a pixel kept out of too many samples in a row is learned all the same: what
+            # stays "foreground" for minutes (a changed wall, a parked object) is scenery
+            run = self._masked_run.get(camera_name)
+            if run is None or run.shape != fg.shape:
+                run = np.zeros(fg.shape, np.uint16)
+            run = np.where(fg, np.minimum(run + 1, 65535), 0).astype(np.uint16)
+            self._masked_run[camera_name] = run
+            fg &= run <= cfg.bg_max_masked
+            if fg.any():
+                B = self._bg[camera_name]
+                if B.shape != frame.shape:
+                    B = cv2.resize(B, (frame.shape[1], frame.shape[0]),
+                                   interpolation=cv2.INTER_AREA)
+                sample = frame.copy()
+                sample[fg] = np.clip(B[fg], 0, 255).astype(np.uint8)
+        hist.append(sample)
+        n = self._since_update.get(camera_name, 0) + 1
+        if n >= max(1, cfg.bg_update_every // cfg.bg_sample_every):
             self.set_background(camera_name, np.median(np.stack(hist), axis=0))
             n = 0
         self._since_update[camera_name] = n
 
+    def update(self, frame: np.ndarray, camera_name: str) -> None:
+        """Feed one frame with no foreground known (:meth:`observe` without a mask)."""
+        self.observe(frame, camera_name)
+
     # segmentation ----------------------------------------------------------------------
     def foreground(self, image: np.ndarray, camera_name: str) -> np.ndarray:
-        """(H, W, 3) uint8 RGB -> (H, W) bool foreground before morphology."""
+        """(H, W, 3) uint8 RGB -> (H, W) bool foreground before morphology (a camera with
+        no model yet starts one from this frame)."""
         image = _check_rgb(image, f"image {camera_name!r}")
-        if camera_name not in self.fitted:
-            self.update(image, camera_name)
+        if camera_name not in self._bg:
+            self.observe(image, camera_name)
         h, w = image.shape[:2]
-        return foreground_mask(image, self._stats(camera_name, h, w), self.config)
+        st = self._stats(camera_name, h, w)
+        level = noise_floor(image, st)
+        if np.isfinite(level):
+            old = self._noise.get(camera_name)
+            self._noise[camera_name] = level if old is None else 0.9 * old + 0.1 * level
+        return foreground_mask(image, st, self.config)
+
+    def noise_floor(self) -> float:
+        """Median over the cameras of each one's running noise floor (RGB units, see
+        :func:`noise_floor`); NaN before any frame was segmented."""
+        return float(np.median(list(self._noise.values()))) if self._noise else float("nan")
 
     def segment(self, image: np.ndarray, camera_name: str) -> np.ndarray:
-        """(H, W, 3) uint8 RGB -> (H, W) int32 instance labels (connected components)."""
-        fg = self.foreground(image, camera_name)
-        return clean_foreground(fg, self.config)
+        """(H, W, 3) uint8 RGB -> (H, W) int32 instance labels (connected components).
+
+        With ``auto_observe`` the frame then feeds the online model, its own foreground
+        kept out of the sample."""
+        labels = clean_foreground(self.foreground(image, camera_name), self.config)
+        if self.auto_observe:
+            self.observe(image, camera_name, labels)
+        return labels
 
 
 _ONES3 = np.ones((1, 3), np.float32)
@@ -221,12 +315,31 @@ def _bg_stats(background: np.ndarray) -> _BgStats:
     return _BgStats(B, BB, norm2, idx, lum[idx])
 
 
+def noise_floor(image: np.ndarray, background: np.ndarray | _BgStats) -> float:
+    """A frame's noise floor: the median colour distance ``|I / g - B|`` (RGB 0-255 units,
+    after the gain correction) over sampled bright background pixels. Most of a frame is
+    background, so this is what sensor noise, compression and drifting light leave: about
+    1 on clean renders, 5-15 on real 360x288 JPEG footage. NaN when too few pixels."""
+    st = background if isinstance(background, _BgStats) else _bg_stats(background)
+    if st.gain_idx.size <= 100 or st.B.shape != image.shape:
+        return float("nan")
+    I = image.reshape(-1, 3)[st.gain_idx].astype(np.float32)
+    B = st.B.reshape(-1, 3)[st.gain_idx]
+    lum = I.sum(axis=1)
+    gain = float(np.median(lum / st.lum))
+    if not (np.isfinite(gain) and gain > 0.05):
+        gain = 1.0
+    return float(np.median(np.sqrt(((I / gain - B) ** 2).sum(axis=1))))
+
+
 def foreground_mask(image: np.ndarray, background: np.ndarray | _BgStats,
                     config: SegmentationConfig) -> np.ndarray:
     """Pixelwise foreground test with gain correction and shadow suppression.
 
     With ``g`` the frame's gain (median brightness ratio to the background over bright
-    background pixels) and ``I' = I / g``: candidate if ``|I' - B| > fg_threshold``;
+    background pixels) and ``I' = I / g``: candidate if ``|I' - B| > t`` with
+    ``t = max(fg_threshold, noise_k * median |I' - B|)`` (the median over sampled pixels is
+    the frame's noise floor: near 1 on clean renders, 5-15 on real 360x288 JPEG footage);
     brightness ratio ``a = I'.B / B.B``; chromaticity distortion
     ``|I' - a B| / max(|B|, 40)``; a shadow is a candidate with low distortion and ``a`` in the
     shadow band.
@@ -254,7 +367,13 @@ def foreground_mask(image: np.ndarray, background: np.ndarray | _BgStats,
             IB /= gain
     BB = st.BB
     diff2 = II - 2.0 * IB + (BB - 1.0)
-    cand = diff2 > config.fg_threshold ** 2
+    thr = config.fg_threshold
+    if config.noise_k > 0 and st.gain_idx.size > 100:
+        # the frame's own difference level: sensor noise, JPEG, drifting light (most pixels
+        # of a frame are background, so the median difference is the noise floor)
+        level = float(np.sqrt(max(np.median(diff2.reshape(-1)[st.gain_idx]), 0.0)))
+        thr = max(thr, config.noise_k * level)
+    cand = diff2 > thr ** 2
     alpha = IB / BB
     cd2 = (II - IB * alpha) / st.norm2
     shadow = (cd2 < config.shadow_chroma ** 2) & (alpha >= config.shadow_low) & (

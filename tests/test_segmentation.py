@@ -59,7 +59,8 @@ def test_gain_correction_removes_exposure_shift() -> None:
     img = np.clip(bg.astype(np.float32) * 1.25, 0, 255).astype(np.uint8)
     img[10:40, 20:30] = (30, 140, 40)
     on = BackgroundSegmenter().fit({"C1": bg}).segment(img, "C1")
-    off = BackgroundSegmenter(SegmentationConfig(gain_correction=False, shadow_high=0.9)
+    off = BackgroundSegmenter(SegmentationConfig(gain_correction=False, shadow_high=0.9,
+                                                 noise_k=0.0)  # the noise floor alone hides it
                               ).fit({"C1": bg}).segment(img, "C1")
     outside = np.ones((H, W), bool)
     outside[8:42, 18:32] = False
@@ -250,3 +251,85 @@ def test_mog2_online_background() -> None:
     lab = seg.segment(f, "C1")
     assert (lab[20:60, 70:80] > 0).mean() > 0.9
     assert (lab[:, :60] > 0).mean() < 0.01
+
+
+def test_window_follows_light_drift_but_not_a_person_standing_still() -> None:
+    """Seeded with an empty frame, the window learns a brightening of half the scene, while
+    a person who stands still the whole time, handed in as the frame's people (as the
+    Detector does with its final masks), stays foreground (selective update)."""
+    bg = _background()
+    cfg = SegmentationConfig(bg_history=5, bg_sample_every=2, bg_update_every=2,
+                             noise_k=0.0)
+    seg = BackgroundSegmenter(cfg, auto_observe=False).fit({"C1": bg})
+    lit = np.clip(bg.astype(int) + np.where(np.arange(W) < W // 2, 40, 0)[None, :, None],
+                  0, 255).astype(np.uint8)      # the left half got brighter (sun)
+    person = np.zeros((H, W), bool)
+    person[20:60, 120:130] = True
+    for _ in range(24):
+        f = lit.copy()
+        f[person] = (200, 30, 200)              # standing still at the same place
+        lab = seg.segment(f, "C1")
+        seg.observe(f, "C1", person)
+    assert (lab[:, : W // 2 - 5] > 0).mean() < 0.01     # the light change was learned
+    assert (lab[20:60, 120:130] > 0).mean() > 0.9       # the person was not
+
+
+def test_what_stays_foreground_too_long_is_learned() -> None:
+    """On its own the segmenter keeps its own foreground out of the samples, but not for
+    more than ``bg_max_masked`` samples in a row."""
+    bg = _background()
+    cfg = SegmentationConfig(bg_history=5, bg_sample_every=1, bg_update_every=1,
+                             bg_max_masked=6, noise_k=0.0)
+    seg = BackgroundSegmenter(cfg).fit({"C1": bg})
+    changed = bg.copy()
+    changed[10:50, 10:60] = (30, 160, 40)       # a new poster on the wall
+    first = seg.segment(changed, "C1")
+    for _ in range(6):
+        assert (seg.segment(changed, "C1")[10:50, 10:60] > 0).mean() > 0.9
+    for _ in range(6):
+        last = seg.segment(changed, "C1")
+    assert (first[10:50, 10:60] > 0).mean() > 0.9 and not (last > 0).any()
+
+
+def test_frozen_background_does_not_learn() -> None:
+    bg = _background()
+    seg = BackgroundSegmenter(SegmentationConfig(bg_adapt=False, bg_history=3,
+                                                 bg_sample_every=1, bg_update_every=1))
+    seg.fit({"C1": bg})
+    shifted = np.clip(bg.astype(int) + 60, 0, 255).astype(np.uint8)
+    shifted[:, :, 0] = bg[:, :, 0]              # a colour change, not a gain
+    for _ in range(10):
+        seg.segment(shifted, "C1")
+    np.testing.assert_array_equal(seg.background("C1", H, W), bg.astype(np.float32))
+    assert not seg.learns("C1")
+
+
+def test_noise_floor_raises_the_threshold_on_noisy_frames() -> None:
+    bg = _background()
+    rng = np.random.default_rng(1)
+    noisy = np.clip(bg + rng.normal(0, 12, bg.shape), 0, 255).astype(np.uint8)
+    fixed = BackgroundSegmenter(SegmentationConfig(noise_k=0.0, bg_adapt=False)).fit(
+        {"C1": bg})
+    adaptive = BackgroundSegmenter(SegmentationConfig(noise_k=2.5, bg_adapt=False)).fit(
+        {"C1": bg})
+    assert fixed.foreground(noisy, "C1").mean() > 0.2            # noise is "foreground"
+    assert adaptive.foreground(noisy, "C1").mean() < 0.02
+    person = noisy.copy()
+    person[20:60, 70:80] = (200, 30, 200)
+    assert adaptive.foreground(person, "C1")[20:60, 70:80].mean() > 0.9
+
+
+def test_seeded_at_full_size_then_fed_smaller_frames_keeps_the_seed() -> None:
+    """Empty frames at the camera's size seed a model that then sees processing-size
+    frames: the seed is resized, not thrown away for a frame with people in it."""
+    bg = _background()
+    cfg = SegmentationConfig(bg_history=5, bg_sample_every=1, bg_update_every=1)
+    seg = BackgroundSegmenter(cfg).fit({"C1": bg})
+    import cv2
+    small = cv2.resize(bg, (W // 2, H // 2), interpolation=cv2.INTER_AREA)
+    f = small.copy()
+    f[10:30, 30:35] = (200, 30, 200)
+    for _ in range(3):
+        lab = seg.segment(f, "C1")
+    assert (lab[10:30, 30:35] > 0).mean() > 0.9
+    assert seg.background("C1", H // 2, W // 2).shape == (H // 2, W // 2, 3)
