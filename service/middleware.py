@@ -17,9 +17,11 @@ from __future__ import annotations
 import hmac
 import json
 import logging
+import re
 import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
+from urllib.parse import parse_qs
 
 import anyio
 
@@ -33,6 +35,8 @@ ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 access_log = logging.getLogger("dchm.access")
 
+#: GET routes of the live page, which may carry the token as ``?token=``.
+_PAGE_PATH = re.compile(r"^/scenes/[A-Za-z0-9_-]{1,64}(/view|/events|/streams/frames/[^/]+)?$")
 #: Routes that need no token (liveness probes).
 OPEN_PATHS = ("/health",)
 
@@ -116,6 +120,12 @@ class RequestLimitsMiddleware:
         if token is not None and path not in OPEN_PATHS:
             given = headers.get(b"authorization", b"")
             want = b"Bearer " + token.get_secret_value().encode()
+            if method == "GET" and _PAGE_PATH.match(path):
+                # the live page's own requests: a browser's EventSource and <img> cannot
+                # set headers, so these GETs may carry ?token= instead
+                q = parse_qs((scope.get("query_string") or b"").decode("latin-1"))
+                if q.get("token"):
+                    given = b"Bearer " + q["token"][0].encode()
             if not hmac.compare_digest(given, want):
                 await self._json(send, 401, "missing or wrong bearer token (Authorization: "
                                  "Bearer <token>)", "unauthorized",

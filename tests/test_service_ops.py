@@ -148,3 +148,21 @@ def test_openapi_says_what_the_service_answers() -> None:
         r = c.request("PATCH", "/scenes/x")
         assert r.status_code == 405
         assert r.headers["allow"] == "DELETE, GET, PUT"
+
+
+def test_live_page_routes_take_the_token_as_a_query_parameter() -> None:
+    """A browser's EventSource and <img> cannot send headers: the live page's GETs may
+    carry ?token=, every other route still needs the header."""
+    with client(auth_token="s3cret") as c:
+        assert c.put("/scenes/x", json={}, headers={"Authorization": "Bearer s3cret"}
+                     ).status_code == 422               # reaches validation: authorised
+        assert c.get("/scenes/x/view").status_code == 401
+        assert c.get("/scenes/x/view?token=wrong").status_code == 401
+        assert c.get("/scenes/x/view?token=s3cret").status_code != 401
+        assert c.get("/scenes/x/events?token=s3cret&limit=1&timeout=0.1").status_code != 401
+        assert c.get("/scenes?token=s3cret").status_code == 401        # not a page route
+        assert c.get("/metrics?token=s3cret").status_code == 401
+        assert c.put("/scenes/x/view?token=s3cret", json={}).status_code == 401
+    page = (__import__("pathlib").Path(__file__).resolve().parents[1] / "service" / "static"
+            / "view.html").read_text()
+    assert "authed(`/scenes/${SCENE}/events`)" in page
