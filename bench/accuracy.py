@@ -58,7 +58,10 @@ def find_model(arg: str | None) -> Path | None:
         if not p.is_file():
             raise SystemExit(f"accuracy: --onnx {p} does not exist")
         return p
-    cands = [p for p in (REPO / "models").glob("*.onnx") if p.with_suffix(".json").is_file()]
+    from dchm.models import is_depth_card
+
+    cands = [p for p in (REPO / "models").glob("*.onnx")
+             if p.with_suffix(".json").is_file() and is_depth_card(p.with_suffix(".json"))]
     return max(cands, key=lambda p: p.stat().st_mtime) if cands else None
 
 

@@ -73,8 +73,23 @@ def model_file(folder: str | Path, name: object) -> Path:
     return Path(folder) / f"{name}.onnx"
 
 
+def is_depth_card(card: Path) -> bool:
+    """Whether a model card describes a depth network (cards of other models, such as the
+    person-box detector, name their ``task``; depth cards have none or ``"depth"``)."""
+    try:
+        import json
+
+        data = json.loads(card.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and data.get("task", "depth") == "depth"
+
+
 def shipped_model(folder: str | Path | None = None) -> Path | None:
-    """The first model (by name) of ``folder`` (default: the shipped models), or ``None``."""
+    """The first depth model (by name) of ``folder`` (default: the shipped models), or
+    ``None``; models whose card names another task are skipped."""
     folder = Path(folder) if folder is not None else SHIPPED_MODELS_DIR
-    have = available_models(folder)
-    return folder / f"{have[0]}.onnx" if have else None
+    for name in available_models(folder):
+        if is_depth_card(folder / f"{name}.json"):
+            return folder / f"{name}.onnx"
+    return None

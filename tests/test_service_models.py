@@ -165,3 +165,16 @@ def test_bad_model_is_one_line_and_exit_2(tmp_path: Path, kind: str, how: str,
     assert rc == 2
     assert len(err) == 1 and err[0].startswith("dchm serve: error:"), err
     assert path.name in err[0]
+
+
+def test_shipped_model_is_a_depth_model_whatever_sorts_first(tmp_path) -> None:
+    import json
+
+    from dchm.models import shipped_model
+
+    for name, card in (("a-boxes", {"task": "person-boxes"}), ("b-depth", {"input_size": [1, 1]})):
+        (tmp_path / f"{name}.onnx").write_bytes(b"x")
+        (tmp_path / f"{name}.json").write_text(json.dumps(card))
+    assert shipped_model(tmp_path) == tmp_path / "b-depth.onnx"
+    (tmp_path / "b-depth.json").unlink()
+    assert shipped_model(tmp_path) is None

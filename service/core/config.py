@@ -36,16 +36,19 @@ log = logging.getLogger(__name__)
 
 
 def find_shipped_model(models_dir: Path = MODELS_DIR) -> Path | None:
-    """The first ``models/*.onnx`` (sorted by name) that has a model card JSON beside it."""
+    """The first ``models/*.onnx`` (sorted by name) with a depth model card beside it (cards
+    that name another ``task``, such as the person-box detector, are skipped)."""
     if not models_dir.is_dir():
         return None
     for onnx in sorted(models_dir.glob("*.onnx")):
         card = onnx.with_suffix(".json")
         if card.is_file():
             try:
-                json.loads(card.read_text())
+                data = json.loads(card.read_text())
             except (OSError, json.JSONDecodeError) as exc:
                 log.warning("model card %s unreadable (%s); skipping %s", card, exc, onnx.name)
+                continue
+            if isinstance(data, dict) and data.get("task", "depth") != "depth":
                 continue
             return onnx
     return None
