@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 __all__ = ["GSConfig", "FilterConfig", "NetConfig", "FinetuneConfig", "CompensationConfig",
-           "TrainConfig"]
+           "TrainConfig", "TrainingConfigError", "train_config_from_dict"]
 
 
 class TrainingConfigError(ValueError):
@@ -405,8 +405,18 @@ class CompensationConfig:
 class TrainConfig:
     """The iterative loop (``training.loop.train``).
 
-    frames: at most this many training-split frames are used (0 = all).
-    eval_frames: at most this many test-split frames for the per-loop MODA (0 = all).
+    frames: at most this many training-split frames are used, evenly spaced over the
+        split (0 = all). Default 20: with the other defaults a 3-loop run on terrace-dev
+        (4 cameras, 360x288) stays under 30 minutes on a 2-core CPU.
+    eval_frames: at most this many test-split frames for the per-loop MODA, evenly spaced
+        (0 = all).
+    background_frames: without a ``background/`` folder the background model is fitted on
+        the per-camera median of this many evenly spaced training-split frames (25, as
+        ``dchm replay`` registers).
+    auto_input_size: the network input takes the cameras' aspect within ``net``'s pixel
+        budget and at most half the camera resolution (:func:`training.loop.auto_input_size`:
+        160x288 stays 160x288 for 16:9 cameras, 360x288 cameras get 144x176). False =
+        ``net.input_height`` x ``net.input_width`` as given (``--input-size`` sets this).
     seed: seeds torch, numpy and every per-frame GS job.
     superpixels: False = the pixel-wise ablation of GS (no SLIC initialisation).
     compensation: run detection compensation after each loop's fine-tuning.
@@ -441,8 +451,10 @@ class TrainConfig:
     compensation_config: CompensationConfig = CompensationConfig()
     gs: GSConfig = GSConfig()
     filter: FilterConfig = FilterConfig()
-    frames: int = 0
+    frames: int = 20
     eval_frames: int = 0
+    background_frames: int = 25
+    auto_input_size: bool = True
     seed: int = 0
     superpixels: bool = True
     compensation: bool = True
@@ -454,10 +466,46 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _non_negative(self, "frames", "eval_frames", "seed")
-        _positive(self, "metric_point_step")
+        _positive(self, "metric_point_step", "background_frames")
         if self.seed_gate_margin is not None and not 0.0 <= self.seed_gate_margin <= 1.0:
             raise TrainingConfigError("TrainConfig: field 'seed_gate_margin' must be in [0, 1] "
                                       f"or None, got {self.seed_gate_margin!r}")
         if not 0.0 < self.loop_lr_decay <= 1.0:
             raise TrainingConfigError(
                 f"TrainConfig: field 'loop_lr_decay' must be in (0, 1], got {self.loop_lr_decay!r}")
+
+
+_NESTED = {"net": NetConfig, "finetune": FinetuneConfig, "compensation_config": CompensationConfig,
+           "gs": GSConfig, "filter": FilterConfig}
+
+
+def _build(cls: type, d: object, where: str) -> object:
+    import dataclasses
+
+    if not isinstance(d, dict):
+        raise TrainingConfigError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise TrainingConfigError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; "
+                                  f"known: {', '.join(sorted(names))}")
+    kw = {}
+    for k, v in d.items():
+        if cls is TrainConfig and k in _NESTED:
+            kw[k] = _build(_NESTED[k], v, f"{where}.{k}")
+        else:
+            kw[k] = tuple(v) if isinstance(v, list) else v
+    try:
+        return cls(**kw)
+    except TypeError as exc:
+        raise TrainingConfigError(f"{where}: {exc}") from None
+
+
+def train_config_from_dict(d: object, where: str = "config") -> TrainConfig:
+    """A :class:`TrainConfig` from a JSON-like dict of its fields (nested sections as
+    objects: ``{"frames": 8, "gs": {"iterations": 20}}``); missing fields keep their
+    defaults. Unknown keys, wrong types and out-of-range values raise
+    :class:`TrainingConfigError` naming the field (``where`` prefixes the message)."""
+    cfg = _build(TrainConfig, d, where)
+    assert isinstance(cfg, TrainConfig)
+    return cfg

@@ -52,14 +52,14 @@ from dchm.calibration import Calibration
 from dchm.geometry import backproject, ground_depth_map
 
 from .compensation import compensate
-from .config import TrainConfig
+from .config import NetConfig, TrainConfig
 from .depthnet import DepthNet, load_backbone
 from .export import export_onnx
 from .finetune import finetune, make_sample, predict_depth
 
 __all__ = ["TrainReport", "train", "evaluate_moda", "evaluate_depth", "misalignment",
            "resolve_device", "training_masks", "fit_segmenter", "gs_config_for",
-           "network_depths"]
+           "network_depths", "pick_frames", "auto_input_size", "depth_agreement"]
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +75,7 @@ class TrainReport:
     work_dir: Path
     loops: list[dict[str, Any]] = field(default_factory=list)
     resumed_from: int = 0
+    seconds: float = 0.0
 
 
 def resolve_device(device: str | None) -> str:
@@ -100,21 +101,42 @@ def gs_config_for(config: TrainConfig):  # type: ignore[no-untyped-def]
     raise ValueError("the pixel-wise ablation needs GSConfig to have a 'superpixels' field")
 
 
-def fit_segmenter(ds, frames: Sequence[int]):  # type: ignore[no-untyped-def]
+def pick_frames(frames: Sequence[int], n: int) -> list[int]:
+    """At most ``n`` of ``frames`` (sorted), evenly spaced over the sequence (0 = all).
+
+    Evenly spaced rather than the first ``n``: footage changes slowly (the same people
+    standing in the same places for minutes), so spread frames carry more views of the site.
+    """
+    frames = sorted(frames)
+    if n <= 0 or n >= len(frames):
+        return list(frames)
+    idx = np.unique(np.linspace(0, len(frames) - 1, n).round().astype(int))
+    return [frames[i] for i in idx]
+
+
+def fit_segmenter(ds, frames: Sequence[int], *,  # type: ignore[no-untyped-def]
+                  background_frames: int = 25):
+    """The service's background model (:class:`dchm.segmentation.BackgroundSegmenter` with
+    ``DetectorConfig().segmentation``), fitted on the dataset's ``background/`` frames when
+    present, else on the per-camera median of up to ``background_frames`` evenly spaced
+    training frames (what ``dchm replay`` registers: a site has footage, not empty frames).
+    """
+    from dchm.config import DetectorConfig
     from dchm.segmentation import BackgroundSegmenter
 
-    seg = BackgroundSegmenter()
+    seg = BackgroundSegmenter(DetectorConfig().segmentation)
     bgs = ds.backgrounds()
     if bgs:
         seg.fit(bgs)
         log.info("segmenter: fitted on background/ (%d cameras)", len(bgs))
-    else:
-        stacks: dict[str, list[np.ndarray]] = {}
-        for f in frames:
-            for name, img in ds.load_frame(f).images.items():
-                stacks.setdefault(name, []).append(img)
-        seg.fit({n: np.stack(v) for n, v in stacks.items()})
-        log.info("segmenter: fitted on the median of %d training frames", len(frames))
+        return seg
+    pick = pick_frames(frames, background_frames)
+    stacks: dict[str, list[np.ndarray]] = {}
+    for f in pick:
+        for name, img in ds.load_frame(f).images.items():
+            stacks.setdefault(name, []).append(img)
+    seg.fit({n: np.stack(v) for n, v in stacks.items()})
+    log.info("segmenter: fitted on the median of %d training frames", len(pick))
     return seg
 
 
@@ -256,6 +278,272 @@ def _latest_checkpoint(work: Path, loops: int) -> int:
     return k
 
 
+@dataclass
+class _Site:
+    """What every loop reads: the dataset, its splits, the label-free masks, the images.
+
+    Built once by :func:`_open_site`; ``gt_depths`` (where the dataset has depth maps) feed
+    the logged AbsRel only.
+    """
+
+    ds: Any
+    calib: Calibration
+    train_frames: list[int]
+    test_frames: list[int]
+    seg: Any
+    ground: dict[str, np.ndarray]
+    images: dict[int, dict[str, np.ndarray]]
+    gt_depths: dict[int, dict[str, np.ndarray] | None]
+    base_masks: dict[int, dict[str, np.ndarray]]
+    fgs: dict[int, dict[str, np.ndarray]]
+
+
+def auto_input_size(calibration: Calibration, net: NetConfig) -> tuple[int, int]:
+    """The network input (H, W) for a site: its cameras' aspect, within the pixel budget of
+    ``net``'s input and at most half the camera resolution, each side a multiple of
+    ``2 ** (levels - 1)``.
+
+    1920x1080 and 640x360 cameras give ``net``'s 160x288 unchanged; Terrace's 360x288 give
+    144x176 (rather than squeezing 288 rows into 160 and paying for 288 columns of 360).
+    Cameras of different sizes keep ``net``'s size.
+    """
+    sizes = {(c.width, c.height) for c in calibration}
+    if len(sizes) != 1:
+        return net.input_height, net.input_width
+    (cw, ch), = sizes
+    div = 2 ** (len(net.widths) - 1)
+    budget = net.input_height * net.input_width
+    w = min(cw / 2.0, (budget * cw / ch) ** 0.5)
+    h = w * ch / cw
+    return (max(div, int(round(h / div)) * div), max(div, int(round(w / div)) * div))
+
+
+def _open_site(dataset_dir: str | Path, config: TrainConfig,
+               test_frames: tuple[int, int] | None, progress: bool) -> _Site:
+    """Open the dataset, pick the frames, fit the background model, segment every frame."""
+    from tqdm.auto import tqdm
+
+    from dchm.datasets import Dataset
+
+    ds = Dataset.open(dataset_dir, split=list(test_frames) if test_frames else None)
+    calib = ds.calibration
+    train_frames = pick_frames(ds.split("train"), config.frames)
+    test = pick_frames(ds.split("test"), config.eval_frames)
+    if not train_frames:
+        raise ValueError(f"dataset {dataset_dir}: no training frames")
+    seg = fit_segmenter(ds, ds.split("train"), background_frames=config.background_frames)
+    site = _Site(ds, calib, train_frames, test, seg,
+                 {c.name: ground_depth_map(c, calib.ground) for c in calib}, {}, {}, {}, {})
+    for f in tqdm(train_frames, desc="load + segment", disable=not progress, leave=False):
+        fs = ds.load_frame(f)
+        site.images[f] = fs.images
+        site.gt_depths[f] = fs.depths
+        site.base_masks[f], site.fgs[f] = training_masks(seg, fs.images)
+    return site
+
+
+def _resume(work: Path, loops: int, config: TrainConfig, net: torch.nn.Module, site: _Site
+            ) -> tuple[int, dict[int, dict[str, np.ndarray]], list[dict[str, Any]]]:
+    """Load the last complete ``work/loop{k}.pt`` (and its masks); (k, masks, records)."""
+    start = _latest_checkpoint(work, loops)
+    masks = {f: dict(m) for f, m in site.base_masks.items()}
+    if not start:
+        return 0, masks, []
+    ck = torch.load(work / f"loop{start}.pt", map_location="cpu", weights_only=False)
+    if ck.get("config") != _config_dict(config):
+        log.warning("resuming from %s with a different config", work / f"loop{start}.pt")
+    net.load_state_dict(ck["net"])
+    saved = _load_masks(work / f"masks{start}.npz")
+    masks = {f: saved.get(f, dict(site.base_masks[f])) for f in site.train_frames}
+    log.info("resumed from loop %d (%s)", start, work / f"loop{start}.pt")
+    return start, masks, list(ck.get("records", []))[:start]
+
+
+def _pseudo_depth_step(k: int, net: torch.nn.Module, site: _Site,
+                       masks: Mapping[int, Mapping[str, np.ndarray]], config: TrainConfig,
+                       dev: str, progress: bool) -> tuple[list, dict[str, Any]]:
+    """Steps 1-2 of loop ``k``: GS pseudo-depth + filtering per frame, as training samples.
+
+    Frames GS cannot use (no mask pixel, 0 Gaussians) are skipped and counted. Returns the
+    fine-tuning samples and the loop record's label-free figures.
+    """
+    from tqdm.auto import tqdm
+
+    from .pseudodepth import frame_pseudo_depth
+
+    gs_cfg = gs_config_for(config)
+    samples = []
+    n_fg = n_valid = abs_rel_n = 0
+    abs_rel_sum = t_gs = 0.0
+    seed_switched = 0
+    gaussians: list[tuple[int, int]] = []
+    skipped: dict[str, int] = {}
+    t_step = time.perf_counter()
+    for f in tqdm(site.train_frames, desc=f"loop {k}: GS", disable=not progress, leave=False):
+        init = None
+        if k >= 2 or config.init_from_network_first_loop:
+            init, sw = network_depths(net, site.images[f], masks[f], site.ground, site.calib,
+                                      device=dev, gate_margin=config.seed_gate_margin)
+            seed_switched += sw
+        pd = frame_pseudo_depth(site.images[f], masks[f], site.calib, gs_cfg, config.filter,
+                                init_depth=init, device=dev,
+                                seed=config.seed * 100003 + f * 7 + k)
+        t_gs += pd.seconds
+        if pd.skipped is not None:
+            skipped[pd.skipped] = skipped.get(pd.skipped, 0) + 1
+            log.info("loop %d: frame %d skipped (%s)", k, f, pd.skipped)
+            continue
+        gaussians.append((pd.n_initial, pd.n_final))
+        for n, img in site.images[f].items():
+            p = pd.views[n]
+            fgm = masks[f][n] > 0
+            valid = np.asarray(p.valid, bool) & (p.depth > 0)
+            n_fg += int(fgm.sum())
+            n_valid += int((valid & fgm).sum())
+            gd = site.gt_depths[f][n] if site.gt_depths[f] is not None else None
+            if gd is not None:  # synthetic sites only: evaluation, never a target
+                m = valid & (gd > 0)
+                if m.any():
+                    abs_rel_sum += float((np.abs(p.depth[m] - gd[m]) / gd[m]).sum())
+                    abs_rel_n += int(m.sum())
+            samples.append(make_sample(img, masks[f][n], site.ground[n], p.depth, valid,
+                                       config.net, site.calib.camera(n)))
+    g = np.asarray(gaussians, float).reshape(-1, 2)
+    return samples, {
+        "valid_fraction": n_valid / n_fg if n_fg else 0.0,
+        "pseudo_absrel": abs_rel_sum / abs_rel_n if abs_rel_n else None,
+        "gs_seconds_per_frame": t_gs / max(1, len(site.train_frames)),
+        "seed_gate_switched": seed_switched,
+        "frames_skipped": int(sum(skipped.values())),
+        "frames_skipped_by_reason": skipped,
+        "gaussians_initial_per_frame": float(g[:, 0].mean()) if len(g) else 0.0,
+        "gaussians_final_per_frame": float(g[:, 1].mean()) if len(g) else 0.0,
+        "pseudo_depth_seconds": time.perf_counter() - t_step,
+    }
+
+
+def _finetune_step(k: int, net: torch.nn.Module, samples: list, config: TrainConfig,
+                   dev: str, progress: bool) -> dict[str, Any]:
+    """Step 3 of loop ``k``: fine-tune on the loop's samples at ``lr * decay ** (k - 1)``."""
+    t0 = time.perf_counter()
+    ft = dataclasses.replace(config.finetune,
+                             lr=config.finetune.lr * config.loop_lr_decay ** (k - 1))
+    if not samples:  # every frame skipped: nothing to learn from this loop
+        log.warning("loop %d: no training samples (every frame skipped); network unchanged", k)
+        stats: dict[str, float] = {}
+    else:
+        stats = finetune(net, samples, ft, device=dev, seed=config.seed + k,
+                         progress=progress, desc=f"loop {k}: fine-tune")
+    return {"finetune_lr": ft.lr, "finetune": stats, "training_views": len(samples),
+            "finetune_seconds": time.perf_counter() - t0}
+
+
+def _compensation_step(k: int, net: torch.nn.Module, site: _Site,
+                       masks: dict[int, dict[str, np.ndarray]], config: TrainConfig, dev: str,
+                       progress: bool) -> dict[str, Any]:
+    """Step 4 of loop ``k``: with the fine-tuned network's depth of every training frame,
+    score its cross-view agreement (label-free) and add compensated masks (in place)."""
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    added = 0
+    agree_net: list[float] = []
+    agree_board: list[float] = []
+    for f in tqdm(site.train_frames, desc=f"loop {k}: compensation", disable=not progress,
+                  leave=False):
+        depths, _ = network_depths(net, site.images[f], masks[f], site.ground, site.calib,
+                                   device=dev, gate_margin=config.seed_gate_margin)
+        a_net, a_board = depth_agreement(site.base_masks[f], depths, site.ground, site.calib)
+        agree_net += a_net
+        agree_board += a_board
+        if config.compensation:
+            masks[f], st = compensate(masks[f], depths, site.calib, config.compensation_config,
+                                      foregrounds=site.fgs[f])
+            added += st.total_added
+    return {
+        "agreement_network": float(np.mean(agree_net)) if agree_net else None,
+        "agreement_cardboard": float(np.mean(agree_board)) if agree_board else None,
+        "compensation_added": added,
+        "compensation_seconds": time.perf_counter() - t0,
+    }
+
+
+def depth_agreement(masks: Mapping[str, np.ndarray], depths: Mapping[str, np.ndarray],
+                    ground: Mapping[str, np.ndarray], calibration: Calibration, *,
+                    stride: int = 2) -> tuple[list[float], list[float]]:
+    """Label-free cross-view agreement of one frame's depth, against cardboard depth.
+
+    masks: name -> (H, W) segmenter labels; depths: name -> (H, W) metres (the network);
+    ground: name -> (H, W) ground depth. Per mask that another view sees, the fraction of its
+    back-projected points that land on the other views' foreground
+    (:func:`dchm.consistency.instance_agreement`), under ``depths`` and under cardboard
+    depth. Returns (network scores, cardboard scores), the same masks in both.
+    """
+    from dchm.consistency import instance_agreement
+    from dchm.depth import view_cardboard
+
+    names = list(masks)
+    cams = [calibration.camera(n) for n in names]
+    labs = [np.asarray(masks[n]) for n in names]
+    out_n: list[float] = []
+    out_b: list[float] = []
+    for j, (n, lab) in enumerate(zip(names, labs, strict=True)):
+        if not lab.any():
+            continue
+        board = view_cardboard(lab, ground[n], cams[j])
+        a_n = instance_agreement(lab, depths[n], j, cams, labs, stride=stride)
+        a_b = instance_agreement(lab, board, j, cams, labs, stride=stride)
+        for i, v in a_n.items():
+            if np.isfinite(v) and i in a_b and np.isfinite(a_b[i]):
+                out_n.append(v)
+                out_b.append(a_b[i])
+    return out_n, out_b
+
+
+def _checkpoint(work: Path, k: int, net: torch.nn.Module,
+                masks: Mapping[int, Mapping[str, np.ndarray]], config: TrainConfig,
+                records: list[dict[str, Any]]) -> None:
+    """Step 6: ``masks{k}.npz`` first (a checkpoint without its masks is not resumable),
+    then ``loop{k}.pt``, then ``log.json``."""
+    _save_masks(work / f"masks{k}.npz", masks)
+    tmp = work / f"loop{k}.pt.tmp"
+    torch.save({"loop": k, "net": {n: v.cpu() for n, v in net.state_dict().items()},
+                "net_config": config.net.to_dict(), "config": _config_dict(config),
+                "records": records}, tmp)
+    os.replace(tmp, work / f"loop{k}.pt")
+    (work / LOG_NAME).write_text(json.dumps({"loops": records}, indent=1, default=_jd))
+
+
+def _final_card(dataset_dir: str | Path, out_path: Path, site: _Site, config: TrainConfig,
+                loops: int, dev: str, command: str | None, records: list[dict[str, Any]],
+                total_seconds: float) -> dict[str, Any]:
+    final = records[-1]
+    return {
+        "name": out_path.stem,
+        "training": {
+            "dataset": str(Path(dataset_dir)),
+            "command": command,
+            "loops": loops,
+            "seed": config.seed,
+            "frames": len(site.train_frames),
+            "cameras": site.calib.names,
+            "superpixels": config.superpixels,
+            "device": dev,
+            "seconds": total_seconds,
+            "labels_used": "none (masks from background subtraction; GT only for metrics)",
+            "config": _config_dict(config),
+        },
+        "metrics": {
+            "per_loop": records,
+            "final": {k: final.get(k) for k in ("valid_fraction", "pseudo_absrel",
+                                                "agreement_network", "agreement_cardboard",
+                                                "misalignment_m", "depth_absrel", "moda", "modp",
+                                                "precision", "recall")},
+            "test_frames": len(site.test_frames),
+        },
+    }
+
+
 def train(
     dataset_dir: str | Path,
     out_path: str | Path,
@@ -286,14 +574,9 @@ def train(
     evaluate: compute the test-split metrics (MODA, misalignment) each loop.
     test_frames: optional inclusive ``(first, last)`` test-split override (else the
         dataset's own split rule).
-    on_loop: called with each loop's record (benchmarks print from it).
+    on_loop: called with each loop's record (the CLI and benchmarks print from it).
     """
-    from tqdm.auto import tqdm
-
-    from dchm.datasets import Dataset
-
-    from .pseudodepth import pseudo_depth_for_frame
-
+    t_start = time.perf_counter()
     config = config or TrainConfig()
     if loops < 1:
         raise ValueError(f"loops: must be >= 1, got {loops}")
@@ -303,172 +586,56 @@ def train(
     dev = resolve_device(device)
     work = Path(work_dir) if work_dir is not None else out_path.with_suffix(".work")
     work.mkdir(parents=True, exist_ok=True)
-    ds = Dataset.open(dataset_dir, split=list(test_frames) if test_frames else None)
-    calib = ds.calibration
-    train_frames = list(ds.split("train"))
-    test_frames = list(ds.split("test"))
-    if config.frames:
-        train_frames = train_frames[: config.frames]
-    if config.eval_frames:
-        test_frames = test_frames[: config.eval_frames]
-    if not train_frames:
-        raise ValueError(f"dataset {dataset_dir}: no training frames")
-    gs_cfg = gs_config_for(config)
+    site = _open_site(dataset_dir, config, test_frames, progress)
+    if config.auto_input_size:
+        h, w = auto_input_size(site.calib, config.net)
+        config = dataclasses.replace(config, net=dataclasses.replace(
+            config.net, input_height=h, input_width=w))
     torch.manual_seed(config.seed)
     np.random.seed(config.seed % (2**32))
-    log.info("training on %d frames x %d cameras (device %s, work %s)", len(train_frames),
-             len(calib), dev, work)
-
-    seg = fit_segmenter(ds, train_frames)
-    ground = {c.name: ground_depth_map(c, calib.ground) for c in calib}
-    images: dict[int, dict[str, np.ndarray]] = {}
-    gt_depths: dict[int, dict[str, np.ndarray] | None] = {}
-    base_masks: dict[int, dict[str, np.ndarray]] = {}
-    fgs: dict[int, dict[str, np.ndarray]] = {}
-    for f in tqdm(train_frames, desc="load + segment", disable=not progress, leave=False):
-        fs = ds.load_frame(f)
-        images[f] = fs.images
-        gt_depths[f] = fs.depths
-        base_masks[f], fgs[f] = training_masks(seg, fs.images)
+    log.info("training on %d frames x %d cameras (device %s, network input %dx%d, work %s)",
+             len(site.train_frames), len(site.calib), dev, config.net.input_height,
+             config.net.input_width, work)
 
     net = load_backbone(config.backbone, config.net) if config.backbone else DepthNet(config.net)
     net.to(dev)
-    masks = {f: dict(m) for f, m in base_masks.items()}
-    records: list[dict[str, Any]] = []
-    start = 0
-    log_path = work / LOG_NAME
-    if resume:
-        start = _latest_checkpoint(work, loops)
-        if start:
-            ck = torch.load(work / f"loop{start}.pt", map_location="cpu", weights_only=False)
-            if ck.get("config") != _config_dict(config):
-                log.warning("resuming from %s with a different config", work / f"loop{start}.pt")
-            net.load_state_dict(ck["net"])
-            masks = _load_masks(work / f"masks{start}.npz")
-            missing = [f for f in train_frames if f not in masks]
-            for f in missing:
-                masks[f] = dict(base_masks[f])
-            records = list(ck.get("records", []))[:start]
-            log.info("resumed from loop %d (%s)", start, work / f"loop{start}.pt")
-
-    loop_bar = tqdm(range(start + 1, loops + 1), desc="loops", disable=not progress)
-    for k in loop_bar:
+    start, masks, records = (_resume(work, loops, config, net, site) if resume else
+                             (0, {f: dict(m) for f, m in site.base_masks.items()}, []))
+    for k in range(start + 1, loops + 1):
         t_loop = time.perf_counter()
-        rec: dict[str, Any] = {"loop": k, "frames": len(train_frames), "device": dev}
-        # 1-2. pseudo-depth (GS + filtering), seeded by the network from loop 2 on.
-        samples = []
-        n_fg = n_valid = 0
-        abs_rel_sum = 0.0
-        abs_rel_n = 0
-        t_gs = 0.0
-        seed_switched = 0
-        for f in tqdm(train_frames, desc=f"loop {k}: GS", disable=not progress, leave=False):
-            init = None
-            if k >= 2 or config.init_from_network_first_loop:
-                init, sw = network_depths(net, images[f], masks[f], ground, calib, device=dev,
-                                          gate_margin=config.seed_gate_margin)
-                seed_switched += sw
-            t0 = time.perf_counter()
-            pd = pseudo_depth_for_frame(images[f], masks[f], calib, gs_cfg, config.filter,
-                                        init_depth=init, device=dev,
-                                        seed=config.seed * 100003 + f * 7 + k)
-            t_gs += time.perf_counter() - t0
-            for n, img in images[f].items():
-                p = pd[n]
-                fgm = masks[f][n] > 0
-                valid = np.asarray(p.valid, bool) & (p.depth > 0)
-                n_fg += int(fgm.sum())
-                n_valid += int((valid & fgm).sum())
-                gd = gt_depths[f][n] if gt_depths[f] is not None else None
-                if gd is not None:
-                    m = valid & (gd > 0)
-                    if m.any():
-                        abs_rel_sum += float((np.abs(p.depth[m] - gd[m]) / gd[m]).sum())
-                        abs_rel_n += int(m.sum())
-                samples.append(make_sample(img, masks[f][n], ground[n], p.depth, valid,
-                                           config.net, calib.camera(n)))
-        rec["valid_fraction"] = n_valid / n_fg if n_fg else 0.0
-        rec["pseudo_absrel"] = abs_rel_sum / abs_rel_n if abs_rel_n else None
-        rec["gs_seconds_per_frame"] = t_gs / len(train_frames)
-        rec["seed_gate_switched"] = seed_switched
-        # 3. fine-tune.
-        t0 = time.perf_counter()
-        ft = dataclasses.replace(config.finetune,
-                                 lr=config.finetune.lr * config.loop_lr_decay ** (k - 1))
-        rec["finetune_lr"] = ft.lr
-        rec["finetune"] = finetune(net, samples, ft, device=dev,
-                                   seed=config.seed + k, progress=progress,
-                                   desc=f"loop {k}: fine-tune")
-        rec["finetune_seconds"] = time.perf_counter() - t0
-        # 4. compensation: new masks for the next loop.
-        t0 = time.perf_counter()
-        added = 0
-        if config.compensation:
-            for f in tqdm(train_frames, desc=f"loop {k}: compensation", disable=not progress,
-                          leave=False):
-                depths, _ = network_depths(net, images[f], masks[f], ground, calib, device=dev,
-                                           gate_margin=config.seed_gate_margin)
-                masks[f], st = compensate(masks[f], depths, calib, config.compensation_config,
-                                          foregrounds=fgs[f])
-                added += st.total_added
-        rec["compensation_added"] = added
-        rec["compensation_seconds"] = time.perf_counter() - t0
-        # 5. export + evaluation.
+        rec: dict[str, Any] = {"loop": k, "frames": len(site.train_frames), "device": dev}
+        samples, figures = _pseudo_depth_step(k, net, site, masks, config, dev, progress)
+        rec.update(figures)
+        rec.update(_finetune_step(k, net, samples, config, dev, progress))
+        rec.update(_compensation_step(k, net, site, masks, config, dev, progress))
+        # 5. export + the logged evaluation (the only place annotations are read).
         onnx_k = work / f"loop{k}.onnx"
         export_onnx(net, onnx_k, {"training": {"loop": k}})
         t0 = time.perf_counter()
-        if evaluate and test_frames:
-            rec.update(_evaluate(ds, test_frames, onnx_k, seg, config, progress))
+        if evaluate and site.test_frames:
+            rec.update(_evaluate(site.ds, site.test_frames, onnx_k, site.seg, config,
+                                 progress))
         rec["eval_seconds"] = time.perf_counter() - t0
         rec["loop_seconds"] = time.perf_counter() - t_loop
         records.append(rec)
-        # 6. checkpoint (masks first: a checkpoint without its masks is not resumable).
-        _save_masks(work / f"masks{k}.npz", masks)
-        tmp = work / f"loop{k}.pt.tmp"
-        torch.save({"loop": k, "net": {n: v.cpu() for n, v in net.state_dict().items()},
-                    "net_config": config.net.to_dict(), "config": _config_dict(config),
-                    "records": records}, tmp)
-        os.replace(tmp, work / f"loop{k}.pt")
-        log_path.write_text(json.dumps({"loops": records}, indent=1, default=_jd))
+        _checkpoint(work, k, net, masks, config, records)
         log.info("loop %d: %s", k, _summary(rec))
-        loop_bar.set_postfix(valid=f"{rec['valid_fraction']:.3f}",
-                             moda=_fmt(rec.get("moda")))
         if on_loop is not None:
             on_loop(rec)
 
     if not records:
         raise ValueError(f"work folder {work}: no loop records (checkpoints without a log?)")
-    final = records[-1]
-    card = {
-        "name": out_path.stem,
-        "training": {
-            "dataset": str(Path(dataset_dir)),
-            "command": command,
-            "loops": loops,
-            "seed": config.seed,
-            "frames": len(train_frames),
-            "cameras": calib.names,
-            "superpixels": config.superpixels,
-            "device": dev,
-            "labels_used": "none (masks from background subtraction; GT only for metrics)",
-            "config": _config_dict(config),
-        },
-        "metrics": {
-            "per_loop": records,
-            "final": {k: final.get(k) for k in ("valid_fraction", "pseudo_absrel",
-                                                "misalignment_m", "depth_absrel", "moda", "modp",
-                                                "precision", "recall")},
-            "test_frames": len(test_frames),
-        },
-    }
-    onnx_final = work / f"loop{final['loop']}.onnx"
+    onnx_final = work / f"loop{records[-1]['loop']}.onnx"
     if not onnx_final.is_file():  # resumed past the last loop without its ONNX: re-export
         export_onnx(net, onnx_final, {})
     out_path.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(onnx_final, out_path)
+    total = time.perf_counter() - t_start
+    card = _final_card(dataset_dir, out_path, site, config, loops, dev, command, records, total)
     _, card_path = _write_card(net, out_path, card)
-    log.info("wrote %s and %s", out_path, card_path)
-    return TrainReport(out_path, card_path, work, records, resumed_from=start)
+    log.info("wrote %s and %s (%.1f s)", out_path, card_path, total)
+    return TrainReport(out_path, card_path, work, records, resumed_from=start,
+                       seconds=total)
 
 
 def _write_card(net, out_path: Path, card: dict[str, Any]):  # type: ignore[no-untyped-def]
@@ -535,12 +702,17 @@ def _evaluate(ds, frames: Sequence[int], onnx_path: Path, seg, config: TrainConf
                           point_step=config.metric_point_step, progress=progress)
 
 
-def _fmt(v: Any) -> str:
-    return "n/a" if v is None else f"{v:.2f}"
+def _fmt(v: Any, digits: int = 2) -> str:
+    return "n/a" if v is None else f"{v:.{digits}f}"
 
 
 def _summary(rec: Mapping[str, Any]) -> str:
-    return (f"valid {rec['valid_fraction']:.3f}, AbsRel {_fmt(rec.get('pseudo_absrel'))}, "
+    return (f"valid {rec['valid_fraction']:.3f}, "
+            f"agreement {_fmt(rec.get('agreement_network'), 3)} "
+            f"(cardboard {_fmt(rec.get('agreement_cardboard'), 3)}), "
+            f"Gaussians/frame {rec.get('gaussians_initial_per_frame', 0):.0f}->"
+            f"{rec.get('gaussians_final_per_frame', 0):.0f}, "
+            f"skipped {rec.get('frames_skipped', 0)}, AbsRel {_fmt(rec.get('pseudo_absrel'))}, "
             f"misalignment {_fmt(rec.get('misalignment_m'))} m, MODA {_fmt(rec.get('moda'))}, "
             f"+{rec.get('compensation_added', 0)} masks, {rec['loop_seconds']:.1f} s")
 

@@ -15,7 +15,7 @@ from dchm.calibration import Calibration
 
 from .config import FilterConfig, GSConfig
 
-__all__ = ["PseudoDepth", "pseudo_depth_for_frame"]
+__all__ = ["PseudoDepth", "FramePseudoDepth", "pseudo_depth_for_frame", "frame_pseudo_depth"]
 
 
 @dataclass(frozen=True)
@@ -70,3 +70,55 @@ def pseudo_depth_for_frame(
     res = optimize_frame(images, masks, calibration, gs_config, init_depth=init_depth,
                          device=device, seed=seed)
     return filter_pseudo_depth(res, masks, calibration, filter_config)
+
+
+@dataclass(frozen=True)
+class FramePseudoDepth:
+    """:func:`frame_pseudo_depth`'s answer for one frame.
+
+    views: camera name -> :class:`PseudoDepth`; empty when the frame was skipped.
+    skipped: None, or why no pseudo-depth was made: ``"no_foreground"`` (no view has a
+        person mask pixel) or ``"no_gaussians"`` (no superpixel ray kept a sample that the
+        other views' masks allow: on real footage, a person segmented in one view only).
+    n_initial, n_final: Gaussians seeded and left after pruning (0 when skipped).
+    seconds: wall time of the GS optimisation (0 when skipped before it).
+    """
+
+    views: Mapping[str, PseudoDepth]
+    skipped: str | None
+    n_initial: int
+    n_final: int
+    seconds: float
+
+
+def frame_pseudo_depth(
+    images: Mapping[str, np.ndarray],
+    masks: Mapping[str, np.ndarray],
+    calibration: Calibration,
+    gs_config: GSConfig | None = None,
+    filter_config: FilterConfig | None = None,
+    *,
+    init_depth: Mapping[str, np.ndarray] | None = None,
+    device: str = "cpu",
+    seed: int = 0,
+) -> FramePseudoDepth:
+    """:func:`pseudo_depth_for_frame` that skips, instead of failing or training on
+    nothing, a frame that gives GS nothing to fit; the same arguments.
+
+    A frame is skipped when no view has a mask pixel, or when GS starts with 0 Gaussians
+    (imperfect masks: the sample rule keeps a sample only where every other view sees
+    foreground or nothing). The caller counts the skips; the frame adds no training target.
+    """
+    from .filtering import filter_pseudo_depth
+    from .gs import optimize_frame
+
+    if not any(np.any(np.asarray(m) > 0) for m in masks.values()):
+        return FramePseudoDepth({}, "no_foreground", 0, 0, 0.0)
+    gs_config = gs_config or GSConfig()
+    filter_config = filter_config or FilterConfig()
+    res = optimize_frame(images, masks, calibration, gs_config, init_depth=init_depth,
+                         device=device, seed=seed)
+    if res.n_initial == 0:
+        return FramePseudoDepth({}, "no_gaussians", 0, 0, res.seconds)
+    return FramePseudoDepth(filter_pseudo_depth(res, masks, calibration, filter_config), None,
+                            res.n_initial, len(res.gaussians), res.seconds)
