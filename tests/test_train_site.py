@@ -166,4 +166,4 @@ def test_config_file_then_flags(tmp_path):
     c = build_config(p.parse_args(["--dataset", "x", "--out", "m.onnx", "--config", str(cfg),
                                    "--seed", "11"]))
     assert (c.frames, c.seed, c.gs.iterations, c.finetune.epochs) == (7, 11, 9, 4)
-    assert c.net.widths == (8, 16) and c.gs.processing_width == 320  # untouched default
+    assert c.net.widths == (8, 16) and c.gs.processing_width == 240  # untouched default

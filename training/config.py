@@ -39,9 +39,13 @@ class GSConfig:
     Resolution and budget
     ---------------------
     processing_width: images, masks and cameras are resized so the width is at most this
-        many pixels (aspect kept) before optimisation; 0 = native resolution. Default 320
-        (1/6 of 1920; the issue asks for a reduced resolution).
-    iterations: Adam steps per frame (guess 150; bounded for CPU speed).
+        many pixels (aspect kept) before optimisation; 0 = native resolution. Default 240
+        (1/8 of 1920, 2/3 of Terrace's 360; the shipped model was trained at 240). At 320
+        a Terrace frame cost 26 s of GS at 30 iterations on the loaded 2-core machine.
+    iterations: Adam steps per frame. Default 20: GS starts from the network's depth
+        (``TrainConfig.init_from_network_first_loop``) and settles in a few dozen steps;
+        this keeps a 3-loop site run under 30 minutes on a 2-core CPU (the shipped model
+        used 25; the earlier default 150 took hours on a real site).
 
     Initialisation (paper: SLIC, K = 30 superpixels per person)
     -----------------------------------------------------------
@@ -103,8 +107,8 @@ class GSConfig:
     radius_clip: largest splat radius in pixels (3 sigma, clipped) at processing resolution.
     """
 
-    processing_width: int = 320
-    iterations: int = 150
+    processing_width: int = 240
+    iterations: int = 20
     superpixels: bool = True
     pixel_stride: int = 3
     n_superpixels: int = 30
@@ -309,8 +313,10 @@ class FinetuneConfig:
     ``(log d_pred - log d_ground)^2`` over background pixels that see calibrated ground
     (squared: an absolute pull pinned the residual net to its prior, see training/finetune.py).
 
-    epochs: passes over the loop's training views per loop (each loop fine-tunes further).
-        30: on the site of bench/train_bench.py (60 views, loop-1 pseudo-depth) 4 / 30 / 100
+    epochs: passes over the loop's training views per loop (each loop fine-tunes further,
+        so 3 loops make 18). Default 6, chosen for the 30-minute budget of a site run on a
+        2-core CPU (terrace-dev, 16 frames x 4 views: 0.38 s per view and epoch at 144x176
+        on the loaded machine). The shipped model used 30. Measured earlier at 30: on the site of bench/train_bench.py (60 views, loop-1 pseudo-depth) 4 / 30 / 100
         epochs gave test-split depth AbsRel 0.068 / 0.067 / 0.065 and misalignment
         3.58 / 3.52 / 3.37 m (cardboard: 0.068, 3.55 m), measured with the earlier
         absolute anchor terms; 4 epochs left the network at the cardboard prior.
@@ -327,7 +333,7 @@ class FinetuneConfig:
     grad_clip: gradient-norm clip.
     """
 
-    epochs: int = 30
+    epochs: int = 6
     batch_size: int = 4
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -406,7 +412,7 @@ class TrainConfig:
     """The iterative loop (``training.loop.train``).
 
     frames: at most this many training-split frames are used, evenly spaced over the
-        split (0 = all). Default 20: with the other defaults a 3-loop run on terrace-dev
+        split (0 = all). Default 16: with the other defaults a 3-loop run on terrace-dev
         (4 cameras, 360x288) stays under 30 minutes on a 2-core CPU.
     eval_frames: at most this many test-split frames for the per-loop MODA, evenly spaced
         (0 = all).
@@ -451,7 +457,7 @@ class TrainConfig:
     compensation_config: CompensationConfig = CompensationConfig()
     gs: GSConfig = GSConfig()
     filter: FilterConfig = FilterConfig()
-    frames: int = 20
+    frames: int = 16
     eval_frames: int = 0
     background_frames: int = 25
     auto_input_size: bool = True

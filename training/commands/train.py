@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="checkpoints and logs (default MODEL.work/ beside --out)")
     p.add_argument("--frames", type=int, default=None,
                    help="use at most N training-split frames, evenly spaced (0 = all; "
-                        "default 20)")
+                        "default 16)")
     p.add_argument("--eval-frames", type=int, default=None,
                    help="score at most N test-split frames per loop (0 = all, the default)")
     p.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs per loop")
