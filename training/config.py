@@ -316,10 +316,11 @@ class FinetuneConfig:
     epochs: passes over the loop's training views per loop (each loop fine-tunes further,
         so 3 loops make 18). Default 6, chosen for the 30-minute budget of a site run on a
         2-core CPU (terrace-dev, 16 frames x 4 views: 0.38 s per view and epoch at 144x176
-        on the loaded machine). The shipped model used 30. Measured earlier at 30: on the site of bench/train_bench.py (60 views, loop-1 pseudo-depth) 4 / 30 / 100
-        epochs gave test-split depth AbsRel 0.068 / 0.067 / 0.065 and misalignment
-        3.58 / 3.52 / 3.37 m (cardboard: 0.068, 3.55 m), measured with the earlier
-        absolute anchor terms; 4 epochs left the network at the cardboard prior.
+        on the loaded machine). The shipped model used 30. Measured earlier: on the site
+        of bench/train_bench.py (60 views, loop-1 pseudo-depth) 4 / 30 / 100 epochs gave
+        test-split depth AbsRel 0.068 / 0.067 / 0.065 and misalignment 3.58 / 3.52 /
+        3.37 m (cardboard: 0.068, 3.55 m), measured with the earlier absolute anchor
+        terms; 4 epochs (one loop) left the network at the cardboard prior.
     batch_size: views per step.
     lr, weight_decay: AdamW settings.
     si_lambda: Eigen's lambda (0.5 in Eigen et al. 2014; 1 = fully scale invariant).

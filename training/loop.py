@@ -1,23 +1,39 @@
 """The iterative, label-free training loop (DESIGN.md "Training").
 
-Per loop ``k = 1..loops``::
+:func:`train` reads as its steps; each is one function here::
 
-    masks (background segmenter; loop >= 2 plus compensated masks)
-      -> per-frame superpixel GS pseudo-depth (seeded by the network's depth; optionally
-         through the detector's consistency gate, ``TrainConfig.seed_gate_margin``)
-      -> cross-view filtering (inside ``pseudo_depth_for_frame``)
-      -> fine-tune the depth network on valid pseudo-depth + ground depth
-         (learning rate ``lr * loop_lr_decay ** (k - 1)``)
-      -> detection compensation (new masks for the next loop)
-      -> checkpoint ``work/loop{k}.pt`` + ``work/masks{k}.npz``, ONNX ``work/loop{k}.onnx``,
-         metrics in ``work/log.json``
+    _open_site           dataset, splits (training frames evenly spaced), the service's
+                         background model fitted on the footage, masks of every frame
+    _resume              the last complete checkpoint of the work folder, if any
+    per loop k = 1..loops:
+      _pseudo_depth_step   per-frame superpixel GS (seeded by the network's depth) + the
+                           cross-view filters -> training samples; frames GS cannot seed
+                           (no mask pixel, 0 Gaussians) are skipped and counted
+      _finetune_step       fine-tune on valid pseudo-depth + ground depth
+                           (learning rate ``lr * loop_lr_decay ** (k - 1)``)
+      _compensation_step   the fine-tuned depth of every frame: its cross-view agreement
+                           (label-free) and compensated masks for the next loop
+      export + _evaluate   ``work/loop{k}.onnx``; test-split figures (the only reader of
+                           annotations)
+      _checkpoint          ``work/masks{k}.npz``, ``work/loop{k}.pt``, ``work/log.json``
+    _final_card          the ONNX model + its card (complete command, config, per-loop log)
 
 Training inputs are the images, the calibration and the label-free masks only. Masks come
-from :class:`dchm.segmentation.BackgroundSegmenter` fitted on the dataset's ``background/``
-frames when present, else on the per-camera median of the training frames. Ground-truth
-depth, masks and positions are read only for the logged evaluation:
+from :class:`dchm.segmentation.BackgroundSegmenter` with ``DetectorConfig().segmentation``
+(the service's), fitted on the dataset's ``background/`` frames when present, else on the
+per-camera median of evenly spaced training frames. Per loop, without labels:
 
 * ``valid_fraction``: fraction of training-mask pixels with valid pseudo-depth;
+* ``gaussians_initial_per_frame`` / ``gaussians_final_per_frame``, ``frames_skipped``
+  (``frames_skipped_by_reason``);
+* ``agreement_network`` / ``agreement_cardboard``: mean over the training frames' masks of
+  the fraction of a mask's back-projected points that land on the other views' foreground
+  (:func:`depth_agreement`), under the fine-tuned network's depth and under cardboard depth;
+* times: ``pseudo_depth_seconds`` (``gs_seconds_per_frame``), ``finetune_seconds``,
+  ``compensation_seconds``, ``eval_seconds``, ``loop_seconds``.
+
+Ground-truth depth, masks and positions are read only for the logged evaluation:
+
 * ``pseudo_absrel``: mean ``|d - d_gt| / d_gt`` over valid pseudo-depth pixels (where the
   dataset has ``depth/``);
 * ``misalignment_m``: on the test split, each person's pixels (GT mask, evaluation only,
