@@ -167,3 +167,26 @@ def test_config_file_then_flags(tmp_path):
                                    "--seed", "11"]))
     assert (c.frames, c.seed, c.gs.iterations, c.finetune.epochs) == (7, 11, 9, 4)
     assert c.net.widths == (8, 16) and c.gs.processing_width == 240  # untouched default
+
+
+def test_training_masks_are_the_detectors(scene):
+    """The masks training uses are what the service's detector segments when the footage
+    streams through it in order (same background model, same blob filtering)."""
+    from dchm.datasets import Dataset
+    from dchm.depth import CardboardDepth
+    from dchm.pipeline import Detector
+    from training.loop import detector_masks, fit_segmenter
+
+    ds = Dataset.open(scene)
+    frames = ds.split("train")
+    got = detector_masks(ds, frames, frames[1:2], fit_segmenter(ds, frames))
+    assert list(got) == [frames[1]]
+    det = Detector(ds.calibration, segmenter=fit_segmenter(ds, frames), depth=CardboardDepth())
+    for f in frames[:2]:
+        want = det.detect(ds.load_frame(f).images).masks
+    labs, fgs = got[frames[1]]
+    for n, lab in labs.items():
+        cam = ds.calibration.camera(n)
+        assert lab.shape == (cam.height, cam.width)
+        assert np.array_equal(lab > 0, want[n] > 0) and lab.any()
+        assert np.all(fgs[n][lab > 0])

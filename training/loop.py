@@ -75,7 +75,7 @@ from .finetune import finetune, make_sample, predict_depth
 
 __all__ = ["TrainReport", "train", "evaluate_moda", "evaluate_depth", "misalignment",
            "resolve_device", "training_masks", "fit_segmenter", "gs_config_for",
-           "network_depths", "pick_frames", "auto_input_size", "depth_agreement"]
+           "network_depths", "detector_masks", "pick_frames", "auto_input_size", "depth_agreement"]
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +162,47 @@ def training_masks(seg, images: Mapping[str, np.ndarray]  # type: ignore[no-unty
     masks = {n: np.asarray(seg.segment(img, n), np.int32) for n, img in images.items()}
     fgs = {n: np.asarray(seg.foreground(img, n), bool) for n, img in images.items()}
     return masks, fgs
+
+
+def detector_masks(ds, stream: Sequence[int], keep: Sequence[int],  # type: ignore[no-untyped-def]
+                   seg, *, progress: bool = False
+                   ) -> dict[int, tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]:
+    """The service's masks of the frames ``keep``: every frame of ``stream`` (in order, as
+    the service sees footage) goes through :class:`dchm.pipeline.Detector` with the
+    service's ``DetectorConfig()`` and the segmenter ``seg``, so the masks are the
+    detector's own (its background model, learning as it goes where it does, and whatever
+    it drops as not a person); depth is cardboard (masks do not depend on it).
+
+    Returns frame -> (name -> (H, W) int32 labels, name -> (H, W) bool foreground before
+    morphology), at the calibration's resolution (nearest-neighbour from the detector's
+    processing resolution).
+    """
+    import cv2
+    from tqdm.auto import tqdm
+
+    from dchm.depth import CardboardDepth
+    from dchm.pipeline import Detector
+
+    det = Detector(ds.calibration, segmenter=seg, depth=CardboardDepth())
+    want = set(keep)
+    out: dict[int, tuple[dict[str, np.ndarray], dict[str, np.ndarray]]] = {}
+    for f in tqdm(sorted(stream), desc="segment (detector)", disable=not progress,
+                  leave=False):
+        images = ds.load_frame(f).images
+        res = det.detect(images)
+        if f not in want:
+            continue
+        labs, fgs = {}, {}
+        for n, img in images.items():
+            h, w = img.shape[:2]
+            lab = np.asarray(res.masks[n], np.int32)
+            if lab.shape != (h, w):
+                lab = cv2.resize(lab, (w, h), interpolation=cv2.INTER_NEAREST)
+            labs[n] = lab
+            fg = np.asarray(seg.foreground(img, n), bool)
+            fgs[n] = fg | (lab > 0)
+        out[f] = (labs, fgs)
+    return out
 
 
 def network_depths(net, images: Mapping[str, np.ndarray],  # type: ignore[no-untyped-def]
@@ -347,14 +388,19 @@ def _open_site(dataset_dir: str | Path, config: TrainConfig,
     test = pick_frames(ds.split("test"), config.eval_frames)
     if not train_frames:
         raise ValueError(f"dataset {dataset_dir}: no training frames")
-    seg = fit_segmenter(ds, ds.split("train"), background_frames=config.background_frames)
+    all_train = ds.split("train")
+    seg = fit_segmenter(ds, all_train, background_frames=config.background_frames)
     site = _Site(ds, calib, train_frames, test, seg,
                  {c.name: ground_depth_map(c, calib.ground) for c in calib}, {}, {}, {}, {})
-    for f in tqdm(train_frames, desc="load + segment", disable=not progress, leave=False):
+    # The detector's masks: the whole training footage streams through it up to the last
+    # picked frame, so its background model is in the state the service's would be in.
+    stream = [f for f in all_train if f <= max(train_frames)]
+    found = detector_masks(ds, stream, train_frames, seg, progress=progress)
+    for f in tqdm(train_frames, desc="load", disable=not progress, leave=False):
         fs = ds.load_frame(f)
         site.images[f] = fs.images
         site.gt_depths[f] = fs.depths
-        site.base_masks[f], site.fgs[f] = training_masks(seg, fs.images)
+        site.base_masks[f], site.fgs[f] = found[f]
     return site
 
 
@@ -629,8 +675,11 @@ def train(
         export_onnx(net, onnx_k, {"training": {"loop": k}})
         t0 = time.perf_counter()
         if evaluate and site.test_frames:
-            rec.update(_evaluate(site.ds, site.test_frames, onnx_k, site.seg, config,
-                                 progress))
+            # a fresh background model each loop, seeded as replay seeds it, then learning
+            # along the test frames: the loops' figures are comparable
+            seg = fit_segmenter(site.ds, site.ds.split("train"),
+                                background_frames=config.background_frames)
+            rec.update(_evaluate(site.ds, site.test_frames, onnx_k, seg, config, progress))
         rec["eval_seconds"] = time.perf_counter() - t0
         rec["loop_seconds"] = time.perf_counter() - t_loop
         records.append(rec)
