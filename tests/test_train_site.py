@@ -93,7 +93,7 @@ def test_training_skips_frames_and_reads_no_annotations(scene, tmp_path, monkeyp
                "--config", str(cfg), "--no-eval", "--no-resume", *FAST])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "skipped 2/2 (no_gaussians 2)" in text and "time:" in text and "total" in text
+    assert "skipped 2/2 (no_gaussians 2)" in text and "time:" in text and "(setup " in text
     rec = json.loads(out.with_suffix(".json").read_text())["metrics"]["per_loop"][0]
     assert rec["frames_skipped"] == 2 and rec["frames_skipped_by_reason"] == {"no_gaussians": 2}
     assert rec["training_views"] == 0 and rec["valid_fraction"] == 0.0

@@ -92,6 +92,7 @@ class TrainReport:
     loops: list[dict[str, Any]] = field(default_factory=list)
     resumed_from: int = 0
     seconds: float = 0.0
+    setup_seconds: float = 0.0
 
 
 def resolve_device(device: str | None) -> str:
@@ -649,6 +650,8 @@ def train(
     work = Path(work_dir) if work_dir is not None else out_path.with_suffix(".work")
     work.mkdir(parents=True, exist_ok=True)
     site = _open_site(dataset_dir, config, test_frames, progress)
+    setup_seconds = time.perf_counter() - t_start
+    log.info("setup (background model, the detector's masks): %.1f s", setup_seconds)
     if config.auto_input_size:
         h, w = auto_input_size(site.calib, config.net)
         config = dataclasses.replace(config, net=dataclasses.replace(
@@ -697,10 +700,11 @@ def train(
     shutil.copyfile(onnx_final, out_path)
     total = time.perf_counter() - t_start
     card = _final_card(dataset_dir, out_path, site, config, loops, dev, command, records, total)
+    card["training"]["setup_seconds"] = setup_seconds
     _, card_path = _write_card(net, out_path, card)
     log.info("wrote %s and %s (%.1f s)", out_path, card_path, total)
     return TrainReport(out_path, card_path, work, records, resumed_from=start,
-                       seconds=total)
+                       seconds=total, setup_seconds=setup_seconds)
 
 
 def _write_card(net, out_path: Path, card: dict[str, Any]):  # type: ignore[no-untyped-def]

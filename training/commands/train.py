@@ -169,7 +169,8 @@ def run(args: argparse.Namespace) -> int:
                 command=recorded_command(args), evaluate=not args.no_eval, on_loop=on_loop)
     for r in rep.loops[: rep.resumed_from]:  # loops taken from the checkpoint
         print("(resumed) " + loop_line(r))
-    print(f"total {rep.seconds:.1f} s for {len(rep.loops) - rep.resumed_from} loop(s)"
+    print(f"total {rep.seconds:.1f} s (setup {rep.setup_seconds:.1f} s) for "
+          f"{len(rep.loops) - rep.resumed_from} loop(s)"
           f"{f' after resuming at loop {rep.resumed_from}' if rep.resumed_from else ''}")
     print(f"wrote {rep.model_path} and {rep.card_path}")
     return 0
