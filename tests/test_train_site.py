@@ -190,3 +190,24 @@ def test_training_masks_are_the_detectors(scene):
         assert lab.shape == (cam.height, cam.width)
         assert np.array_equal(lab > 0, want[n] > 0) and lab.any()
         assert np.all(fgs[n][lab > 0])
+
+
+def test_agreement_filter_drops_pseudo_depth_that_cardboard_beats(scene):
+    """Pseudo-depth pushed 60 % too far loses to cardboard across views: a good part is
+    dropped; the true depth is hardly touched (at most 10 %)."""
+    from dchm.datasets import Dataset
+    from dchm.geometry import ground_depth_map
+    from training.loop import agreement_filter
+
+    ds = Dataset.open(scene)
+    fs = ds.load_frame(ds.frames[0])
+    ground = {c.name: ground_depth_map(c, ds.calibration.ground) for c in ds.calibration}
+    valid = {n: m > 0 for n, m in fs.masks.items()}
+    total = sum(int(v.sum()) for v in valid.values())
+    kept_true, drop_true = agreement_filter(fs.masks, fs.depths, valid, ground, ds.calibration)
+    far = {n: d * 1.6 for n, d in fs.depths.items()}
+    kept_far, drop_far = agreement_filter(fs.masks, far, valid, ground, ds.calibration)
+    assert drop_far > drop_true
+    assert drop_far >= 0.25 * total and drop_true <= 0.1 * total
+    for n in valid:
+        assert not np.any(kept_far[n] & ~valid[n])  # only ever removes pixels

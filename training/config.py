@@ -174,14 +174,23 @@ class FilterConfig:
     min_alpha: rendered alpha below this makes a pixel invalid (no surface, guess 0.5).
     foreground_dilation: other views' person masks are dilated by this many pixels before
         the cross-view foreground test (boundary tolerance; 0 = exact masks).
+    agreement_filter: in the training loop (``training.loop``), a mask's valid pseudo-depth
+        is kept only when, lifted to 3D, it lands on the other views' foreground at least
+        as often as cardboard depth on the same pixels does
+        (:func:`dchm.consistency.instance_agreement`; label-free, our addition for real
+        masks, where GS on a false blob can be self-consistent and still wrong).
     """
 
     tau: float = 0.3
     min_consistent_views: int = 1
     min_alpha: float = 0.5
     foreground_dilation: int = 1
+    agreement_filter: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.agreement_filter, bool):
+            raise TrainingConfigError(f"FilterConfig: field 'agreement_filter' must be a bool, "
+                                      f"got {self.agreement_filter!r}")
         _positive(self, "tau", "min_consistent_views")
         _non_negative(self, "foreground_dilation")
         if not 0.0 <= self.min_alpha <= 1.0:

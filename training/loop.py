@@ -75,7 +75,8 @@ from .finetune import finetune, make_sample, predict_depth
 
 __all__ = ["TrainReport", "train", "evaluate_moda", "evaluate_depth", "misalignment",
            "resolve_device", "training_masks", "fit_segmenter", "gs_config_for",
-           "network_depths", "detector_masks", "pick_frames", "auto_input_size", "depth_agreement"]
+           "network_depths", "detector_masks", "agreement_filter", "pick_frames",
+           "auto_input_size", "depth_agreement"]
 
 log = logging.getLogger(__name__)
 
@@ -436,7 +437,7 @@ def _pseudo_depth_step(k: int, net: torch.nn.Module, site: _Site,
 
     gs_cfg = gs_config_for(config)
     samples = []
-    n_fg = n_valid = abs_rel_n = 0
+    n_fg = n_valid = abs_rel_n = n_dropped = 0
     abs_rel_sum = t_gs = 0.0
     seed_switched = 0
     gaussians: list[tuple[int, int]] = []
@@ -457,10 +458,17 @@ def _pseudo_depth_step(k: int, net: torch.nn.Module, site: _Site,
             log.info("loop %d: frame %d skipped (%s)", k, f, pd.skipped)
             continue
         gaussians.append((pd.n_initial, pd.n_final))
+        valids = {n: np.asarray(p.valid, bool) & (p.depth > 0) & (masks[f][n] > 0)
+                  for n, p in pd.views.items()}
+        if config.filter.agreement_filter:
+            valids, dropped = agreement_filter(masks[f], {n: p.depth for n, p in
+                                                          pd.views.items()},
+                                               valids, site.ground, site.calib)
+            n_dropped += dropped
         for n, img in site.images[f].items():
             p = pd.views[n]
             fgm = masks[f][n] > 0
-            valid = np.asarray(p.valid, bool) & (p.depth > 0)
+            valid = valids[n]
             n_fg += int(fgm.sum())
             n_valid += int((valid & fgm).sum())
             gd = site.gt_depths[f][n] if site.gt_depths[f] is not None else None
@@ -474,6 +482,7 @@ def _pseudo_depth_step(k: int, net: torch.nn.Module, site: _Site,
     g = np.asarray(gaussians, float).reshape(-1, 2)
     return samples, {
         "valid_fraction": n_valid / n_fg if n_fg else 0.0,
+        "agreement_filter_dropped": n_dropped / n_fg if n_fg else 0.0,
         "pseudo_absrel": abs_rel_sum / abs_rel_n if abs_rel_n else None,
         "gs_seconds_per_frame": t_gs / max(1, len(site.train_frames)),
         "seed_gate_switched": seed_switched,
@@ -529,6 +538,44 @@ def _compensation_step(k: int, net: torch.nn.Module, site: _Site,
         "compensation_added": added,
         "compensation_seconds": time.perf_counter() - t0,
     }
+
+
+def agreement_filter(masks: Mapping[str, np.ndarray], depths: Mapping[str, np.ndarray],
+                     valid: Mapping[str, np.ndarray], ground: Mapping[str, np.ndarray],
+                     calibration: Calibration, *, stride: int = 2
+                     ) -> tuple[dict[str, np.ndarray], int]:
+    """Drop a mask's valid pseudo-depth where cardboard depth agrees better across views.
+
+    masks: name -> (H, W) labels; depths: name -> (H, W) pseudo-depth, metres; valid: name
+    -> (H, W) bool; ground: name -> (H, W) ground depth. Per view and mask, the valid pixels
+    are lifted with the pseudo-depth and with cardboard depth
+    (:func:`dchm.consistency.instance_agreement` against the other views' masks); when the
+    pseudo-depth's agreement is lower, that mask's pixels become invalid.
+    Returns (name -> (H, W) bool, pixels dropped).
+    """
+    from dchm.consistency import instance_agreement
+    from dchm.depth import view_cardboard
+
+    names = list(masks)
+    cams = [calibration.camera(n) for n in names]
+    labs = [np.asarray(masks[n]) for n in names]
+    out: dict[str, np.ndarray] = {}
+    dropped = 0
+    for j, n in enumerate(names):
+        ok = np.asarray(valid[n], bool).copy()
+        lab_v = np.where(ok, labs[j], 0)
+        if lab_v.any():
+            board = view_cardboard(labs[j], ground[n], cams[j])
+            a_pd = instance_agreement(lab_v, np.asarray(depths[n]), j, cams, labs, stride=stride)
+            a_cb = instance_agreement(lab_v, board, j, cams, labs, stride=stride)
+            worse = [i for i, v in a_pd.items()
+                     if np.isfinite(v) and np.isfinite(a_cb.get(i, np.nan)) and v < a_cb[i]]
+            if worse:
+                m = np.isin(lab_v, worse)
+                dropped += int(m.sum())
+                ok[m] = False
+        out[n] = ok
+    return out, dropped
 
 
 def depth_agreement(masks: Mapping[str, np.ndarray], depths: Mapping[str, np.ndarray],
