@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 __all__ = ["GSConfig", "FilterConfig", "NetConfig", "FinetuneConfig", "CompensationConfig",
-           "TrainConfig"]
+           "TrainConfig", "TrainingConfigError", "train_config_from_dict"]
 
 
 class TrainingConfigError(ValueError):
@@ -39,9 +39,13 @@ class GSConfig:
     Resolution and budget
     ---------------------
     processing_width: images, masks and cameras are resized so the width is at most this
-        many pixels (aspect kept) before optimisation; 0 = native resolution. Default 320
-        (1/6 of 1920; the issue asks for a reduced resolution).
-    iterations: Adam steps per frame (guess 150; bounded for CPU speed).
+        many pixels (aspect kept) before optimisation; 0 = native resolution. Default 240
+        (1/8 of 1920, 2/3 of Terrace's 360; the shipped model was trained at 240). At 320
+        a Terrace frame cost 26 s of GS at 30 iterations on the loaded 2-core machine.
+    iterations: Adam steps per frame. Default 20: GS starts from the network's depth
+        (``TrainConfig.init_from_network_first_loop``) and settles in a few dozen steps;
+        this keeps a 3-loop site run under 30 minutes on a 2-core CPU (the shipped model
+        used 25; the earlier default 150 took hours on a real site).
 
     Initialisation (paper: SLIC, K = 30 superpixels per person)
     -----------------------------------------------------------
@@ -103,8 +107,8 @@ class GSConfig:
     radius_clip: largest splat radius in pixels (3 sigma, clipped) at processing resolution.
     """
 
-    processing_width: int = 320
-    iterations: int = 150
+    processing_width: int = 240
+    iterations: int = 20
     superpixels: bool = True
     pixel_stride: int = 3
     n_superpixels: int = 30
@@ -170,14 +174,23 @@ class FilterConfig:
     min_alpha: rendered alpha below this makes a pixel invalid (no surface, guess 0.5).
     foreground_dilation: other views' person masks are dilated by this many pixels before
         the cross-view foreground test (boundary tolerance; 0 = exact masks).
+    agreement_filter: in the training loop (``training.loop``), a mask's valid pseudo-depth
+        is kept only when, lifted to 3D, it lands on the other views' foreground at least
+        as often as cardboard depth on the same pixels does
+        (:func:`dchm.consistency.instance_agreement`; label-free, our addition for real
+        masks, where GS on a false blob can be self-consistent and still wrong).
     """
 
     tau: float = 0.3
     min_consistent_views: int = 1
     min_alpha: float = 0.5
     foreground_dilation: int = 1
+    agreement_filter: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.agreement_filter, bool):
+            raise TrainingConfigError(f"FilterConfig: field 'agreement_filter' must be a bool, "
+                                      f"got {self.agreement_filter!r}")
         _positive(self, "tau", "min_consistent_views")
         _non_negative(self, "foreground_dilation")
         if not 0.0 <= self.min_alpha <= 1.0:
@@ -309,11 +322,14 @@ class FinetuneConfig:
     ``(log d_pred - log d_ground)^2`` over background pixels that see calibrated ground
     (squared: an absolute pull pinned the residual net to its prior, see training/finetune.py).
 
-    epochs: passes over the loop's training views per loop (each loop fine-tunes further).
-        30: on the site of bench/train_bench.py (60 views, loop-1 pseudo-depth) 4 / 30 / 100
-        epochs gave test-split depth AbsRel 0.068 / 0.067 / 0.065 and misalignment
-        3.58 / 3.52 / 3.37 m (cardboard: 0.068, 3.55 m), measured with the earlier
-        absolute anchor terms; 4 epochs left the network at the cardboard prior.
+    epochs: passes over the loop's training views per loop (each loop fine-tunes further,
+        so 3 loops make 18). Default 6, chosen for the 30-minute budget of a site run on a
+        2-core CPU (terrace-dev, 16 frames x 4 views: 0.38 s per view and epoch at 144x176
+        on the loaded machine). The shipped model used 30. Measured earlier: on the site
+        of bench/train_bench.py (60 views, loop-1 pseudo-depth) 4 / 30 / 100 epochs gave
+        test-split depth AbsRel 0.068 / 0.067 / 0.065 and misalignment 3.58 / 3.52 /
+        3.37 m (cardboard: 0.068, 3.55 m), measured with the earlier absolute anchor
+        terms; 4 epochs (one loop) left the network at the cardboard prior.
     batch_size: views per step.
     lr, weight_decay: AdamW settings.
     si_lambda: Eigen's lambda (0.5 in Eigen et al. 2014; 1 = fully scale invariant).
@@ -327,7 +343,7 @@ class FinetuneConfig:
     grad_clip: gradient-norm clip.
     """
 
-    epochs: int = 30
+    epochs: int = 6
     batch_size: int = 4
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -405,8 +421,18 @@ class CompensationConfig:
 class TrainConfig:
     """The iterative loop (``training.loop.train``).
 
-    frames: at most this many training-split frames are used (0 = all).
-    eval_frames: at most this many test-split frames for the per-loop MODA (0 = all).
+    frames: at most this many training-split frames are used, evenly spaced over the
+        split (0 = all). Default 16: with the other defaults a 3-loop run on terrace-dev
+        (4 cameras, 360x288) stays under 30 minutes on a 2-core CPU.
+    eval_frames: at most this many test-split frames for the per-loop MODA, evenly spaced
+        (0 = all).
+    background_frames: without a ``background/`` folder the background model is fitted on
+        the per-camera median of this many evenly spaced training-split frames (25, as
+        ``dchm replay`` registers).
+    auto_input_size: the network input takes the cameras' aspect within ``net``'s pixel
+        budget and at most half the camera resolution (:func:`training.loop.auto_input_size`:
+        160x288 stays 160x288 for 16:9 cameras, 360x288 cameras get 144x176). False =
+        ``net.input_height`` x ``net.input_width`` as given (``--input-size`` sets this).
     seed: seeds torch, numpy and every per-frame GS job.
     superpixels: False = the pixel-wise ablation of GS (no SLIC initialisation).
     compensation: run detection compensation after each loop's fine-tuning.
@@ -441,8 +467,10 @@ class TrainConfig:
     compensation_config: CompensationConfig = CompensationConfig()
     gs: GSConfig = GSConfig()
     filter: FilterConfig = FilterConfig()
-    frames: int = 0
+    frames: int = 16
     eval_frames: int = 0
+    background_frames: int = 25
+    auto_input_size: bool = True
     seed: int = 0
     superpixels: bool = True
     compensation: bool = True
@@ -454,10 +482,46 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _non_negative(self, "frames", "eval_frames", "seed")
-        _positive(self, "metric_point_step")
+        _positive(self, "metric_point_step", "background_frames")
         if self.seed_gate_margin is not None and not 0.0 <= self.seed_gate_margin <= 1.0:
             raise TrainingConfigError("TrainConfig: field 'seed_gate_margin' must be in [0, 1] "
                                       f"or None, got {self.seed_gate_margin!r}")
         if not 0.0 < self.loop_lr_decay <= 1.0:
             raise TrainingConfigError(
                 f"TrainConfig: field 'loop_lr_decay' must be in (0, 1], got {self.loop_lr_decay!r}")
+
+
+_NESTED = {"net": NetConfig, "finetune": FinetuneConfig, "compensation_config": CompensationConfig,
+           "gs": GSConfig, "filter": FilterConfig}
+
+
+def _build(cls: type, d: object, where: str) -> object:
+    import dataclasses
+
+    if not isinstance(d, dict):
+        raise TrainingConfigError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise TrainingConfigError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; "
+                                  f"known: {', '.join(sorted(names))}")
+    kw = {}
+    for k, v in d.items():
+        if cls is TrainConfig and k in _NESTED:
+            kw[k] = _build(_NESTED[k], v, f"{where}.{k}")
+        else:
+            kw[k] = tuple(v) if isinstance(v, list) else v
+    try:
+        return cls(**kw)
+    except TypeError as exc:
+        raise TrainingConfigError(f"{where}: {exc}") from None
+
+
+def train_config_from_dict(d: object, where: str = "config") -> TrainConfig:
+    """A :class:`TrainConfig` from a JSON-like dict of its fields (nested sections as
+    objects: ``{"frames": 8, "gs": {"iterations": 20}}``); missing fields keep their
+    defaults. Unknown keys, wrong types and out-of-range values raise
+    :class:`TrainingConfigError` naming the field (``where`` prefixes the message)."""
+    cfg = _build(TrainConfig, d, where)
+    assert isinstance(cfg, TrainConfig)
+    return cfg
