@@ -62,7 +62,9 @@ def main(argv: list[str] | None = None) -> int:
             cmd = [args.schemathesis, "--config-file", str(cfg), "run",
                    f"{url}/openapi.json", "--checks", "all",
                    "--max-examples", str(args.max_examples), "--seed", str(args.seed),
-                   "--request-timeout", "60", "--workers", "1", "--no-color"]
+                   "--request-timeout", "60", "--workers", "1", "--no-color",
+                   # Server-Sent Events never end by themselves (a test covers the route)
+                   "--exclude-path-regex", "/events$"]
             print("$", " ".join(cmd[1:]), flush=True)
             rc = subprocess.call(cmd, cwd=tmp)
             print(f"schemathesis exit code {rc} in {time.perf_counter() - t0:.1f} s")
