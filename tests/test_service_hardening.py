@@ -140,7 +140,9 @@ def test_slow_bodies_hold_no_slot_and_time_out(scene: Dataset) -> None:
                 r = c.post("/detect", files=files, data={"depth": "cardboard"})
                 assert r.status_code == 200, r.text
             for s in slow:
-                answer = s.recv(4096)
+                answer = b""
+                while chunk := s.recv(4096):   # headers and body may come apart
+                    answer += chunk
                 assert answer.startswith(b"HTTP/1.1 408"), answer[:80]
                 assert b"body_timeout_s" in answer
         finally:
