@@ -385,6 +385,11 @@ class NoisyFootageConfig:
         (:class:`FusionConfig` fields of the same names).
     min_confidence, nms_radius: the clustering thresholds then used
         (:class:`ClusteringConfig` fields of the same names).
+    drop_cut_bottom: blobs that touch the image's bottom row give no points (their feet are
+        out of the picture, so cardboard depth places them too near the camera); the other
+        views place those people. Off: on terrace-dev it halved the offset errors (28 -> 16)
+        but lost as many people, MODA 62.4 against 63.0 (ONNX), 61.5 against 61.4
+        (cardboard).
     """
 
     mode: Literal["auto", "on", "off"] = "auto"
@@ -394,9 +399,13 @@ class NoisyFootageConfig:
     filter_dilation: int = 3
     min_confidence: float = 0.2
     nms_radius: float = 0.7
+    drop_cut_bottom: bool = False
 
     def __post_init__(self) -> None:
         _choice(self, "mode", ("auto", "on", "off"))
+        if not isinstance(self.drop_cut_bottom, bool):
+            raise ConfigError(f"NoisyFootageConfig.drop_cut_bottom: expected a bool, got "
+                              f"{self.drop_cut_bottom!r}")
         _num(self, "noise_level", 0, 442)
         _num(self, "min_confirmations", 0, 64, integer=True)
         _num(self, "confirm_weight", 0, 10)

@@ -314,7 +314,10 @@ class Detector:
 
         t = time.perf_counter()
         fc = cfg.fusion
-        parts = [backproject_foreground(labels[j], depth[j], cam, fc.stride,
+        lift = labels
+        if self.noisy and cfg.noisy.drop_cut_bottom:
+            lift = [_without_cut_bottom(lab) for lab in labels]
+        parts = [backproject_foreground(lift[j], depth[j], cam, fc.stride,
                                         image=small[cam.name], view=j, max_depth=fc.max_depth)
                  for j, cam in enumerate(self.cameras)]
         g = Gaussians.concat(parts)
@@ -425,6 +428,15 @@ class Detector:
             views = [names[v] for v in np.nonzero(counts >= cc.min_samples)[0]]
             dets.append(Detection(float(c.centre[0]), float(c.centre[1]), float(conf[i]), views))
         return dets
+
+
+def _without_cut_bottom(labels: np.ndarray) -> np.ndarray:
+    """(H, W) labels with the blobs that touch the bottom image row removed: their feet are
+    out of the picture, so cardboard depth puts them too near the camera."""
+    cut = np.unique(labels[-1][labels[-1] > 0])
+    if cut.size == 0:
+        return labels
+    return np.where(np.isin(labels, cut), 0, labels)
 
 
 def _ms(t0: float) -> float:

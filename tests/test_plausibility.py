@@ -168,3 +168,14 @@ def test_points_no_other_camera_covers_are_kept_by_the_confirmation_rule(look_at
     assert list(keep) == [False, True]
     keep = foreground_filter(g, [a, b], fgs, min_confirmations=1, unseen_ok=np.zeros(2, bool))
     assert list(keep) == [False, False]
+
+
+def test_blobs_cut_by_the_bottom_edge_give_no_points_on_noisy_footage() -> None:
+    from dchm.pipeline import _without_cut_bottom
+
+    lab = np.zeros((20, 30), np.int32)
+    lab[5:20, 2:6] = 1      # reaches the bottom row: feet out of the picture
+    lab[3:12, 10:14] = 2
+    out = _without_cut_bottom(lab)
+    assert not (out == 1).any() and ((out == 2) == (lab == 2)).all()
+    assert _without_cut_bottom(np.zeros((4, 4), np.int32)).sum() == 0
