@@ -87,6 +87,8 @@ class SegmentationConfig:
     noise_k: the threshold also grows to this many times the frame's median colour distance
         to the background (its noise floor: sensor noise, JPEG, light drift), so that real
         cameras are judged against their own noise; 0 = fixed threshold only.
+    noise_smoothing: weight of each new frame in a camera's running noise floor (the
+        value :class:`NoisyFootageConfig` reads; unitless, (0, 1]).
     gain_correction: divide each frame by its median brightness ratio to the background
         (automatic exposure shifts whole frames).
     shadow_chroma: chromaticity distortion (``|I - a B| / |B|``, unitless) below which a
@@ -110,6 +112,7 @@ class SegmentationConfig:
     bg_max_masked: int = 15
     fg_threshold: float = 15.0
     noise_k: float = 2.5
+    noise_smoothing: float = 0.1
     gain_correction: bool = True
     shadow_chroma: float = 0.03
     shadow_low: float = 0.4
@@ -135,6 +138,7 @@ class SegmentationConfig:
                               f"{self.bg_adapt!r}")
         _num(self, "fg_threshold", 0, 442, lo_open=True)
         _num(self, "noise_k", 0, 100)
+        _num(self, "noise_smoothing", 0, 1, lo_open=True)
         if not isinstance(self.gain_correction, bool):
             raise ConfigError(f"SegmentationConfig.gain_correction: expected a bool, got "
                               f"{self.gain_correction!r}")

@@ -266,7 +266,8 @@ class BackgroundSegmenter:
         level = noise_floor(image, st)
         if np.isfinite(level):
             old = self._noise.get(camera_name)
-            self._noise[camera_name] = level if old is None else 0.9 * old + 0.1 * level
+            a = self.config.noise_smoothing
+            self._noise[camera_name] = level if old is None else (1.0 - a) * old + a * level
         return foreground_mask(image, st, self.config)
 
     def noise_floor(self) -> float:
