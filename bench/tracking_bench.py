@@ -6,7 +6,7 @@
 
 Two sites, each run through the detector with its defaults (the service's replay path,
 ``service.replay.LocalBackend``, the shipped ONNX model when there is one, background
-segmentation from the dataset's background/ folder or a per-camera median of its frames),
+segmentation from the dataset's background/ folder or the per-camera consensus of its frames),
 then :class:`dchm.tracking.Tracker` with its default :class:`~dchm.tracking.TrackerConfig`:
 
 * a synthetic scene (4 cameras; the generator knows every identity: ``personID``), also

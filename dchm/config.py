@@ -82,6 +82,12 @@ class SegmentationConfig:
     bg_max_masked: a pixel kept out of more than this many samples in a row is learned all
         the same (15 samples = 60 frames by default: a person standing for a minute at
         1 frame set / s stays foreground; a changed wall does not stay for ever).
+    bg_seed_tolerance: a background seeded from footage (a stack of frames, as ``dchm
+        replay`` and training register a site without empty frames) takes per pixel the
+        colour most frames agree on within this RGB distance
+        (:func:`dchm.segmentation.consensus_background`, our addition; a median needs the
+        floor in more than half of the frames, which crowds and people who stand still
+        break).
     fg_threshold: colour distance ``|I - B|`` (RGB, 0-255 units, after gain correction)
         above which a pixel is a foreground candidate.
     noise_k: the threshold also grows to this many times the frame's median colour distance
@@ -110,6 +116,7 @@ class SegmentationConfig:
     bg_adapt: bool = True
     bg_mask_dilation: int = 3
     bg_max_masked: int = 15
+    bg_seed_tolerance: float = 15.0
     fg_threshold: float = 15.0
     noise_k: float = 2.5
     noise_smoothing: float = 0.1
@@ -133,6 +140,7 @@ class SegmentationConfig:
         _num(self, "bg_sample_every", 1, integer=True)
         _num(self, "bg_mask_dilation", 0, 50, integer=True)
         _num(self, "bg_max_masked", 0, 65535, integer=True)
+        _num(self, "bg_seed_tolerance", 0, 442, lo_open=True)
         if not isinstance(self.bg_adapt, bool):
             raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "
                               f"{self.bg_adapt!r}")
@@ -171,8 +179,11 @@ class DepthConfig:
     cardboard_half_width: the window also grows to this many metres at the column's foot
         depth (a person's half width; 0 = fixed window only).
     cardboard_offset: the cardboard is a vertical board through the foot point facing the
-        camera, moved this far away from it, metres: the body axis stands about half a body
-        depth behind the visible foot.
+        camera, moved this far away from it, metres. 0 (the board through the visible foot):
+        0.15 (half a body depth, towards the body axis) placed people on real footage too
+        far whenever their feet were hidden; measured with ``position="bearings"``, 0 gave
+        terrace-dev, the MultiviewX sample and the synthetic bench scene all more MODA
+        (README, "Real footage").
     min_ground_pixels: fewest ground pixels for the ground-median scale of a relative
         model; below it the view's depth is unknown (0).
     full_res_refine: for a model with the ``"cardboard"`` input channel, person pixels get
@@ -192,7 +203,7 @@ class DepthConfig:
     model_path: str | None = None
     cardboard_window: int = 3
     cardboard_half_width: float = 0.25
-    cardboard_offset: float = 0.15
+    cardboard_offset: float = 0.0
     min_ground_pixels: int = 100
     full_res_refine: bool = True
     consistency_gate: bool = True
@@ -295,6 +306,16 @@ class ClusteringConfig:
     min_confidence: detections below this confidence are dropped (unitless for normalised
         confidences, points for ``"none"``).
     ground_margin: detections may lie this far outside the ground area, metres.
+    position: ``"bearings"`` (where the views' bearing lines cross,
+        :func:`dchm.localisation.bearing_positions`; our addition: a view knows a person's
+        direction far better than their distance, and duplicates from views that disagree
+        on the distance meet at one spot) or ``"median"`` (the cluster's median x, y: the
+        paper's).
+    bearing_lateral, bearing_depth_window: a view's evidence for a detection: its points
+        within this many metres across its ray and along it.
+    bearing_min_points: fewest evidence points for a view to take part.
+    bearing_depth_weight: weight of the views' distances against their bearings
+        (unitless).
     """
 
     tau_cluster: int = 10
@@ -306,9 +327,19 @@ class ClusteringConfig:
     normalise: Literal["best_view", "views", "none"] = "best_view"
     min_confidence: float = 0.1
     ground_margin: float = 0.0
+    position: Literal["median", "bearings"] = "bearings"
+    bearing_lateral: float = 0.3
+    bearing_depth_window: float = 1.0
+    bearing_min_points: int = 8
+    bearing_depth_weight: float = 0.05
 
     def __post_init__(self) -> None:
         _num(self, "tau_cluster", 0, integer=True)
+        _choice(self, "position", ("median", "bearings"))
+        _num(self, "bearing_lateral", 0, lo_open=True)
+        _num(self, "bearing_depth_window", 0, lo_open=True)
+        _num(self, "bearing_min_points", 1, integer=True)
+        _num(self, "bearing_depth_weight", 0, lo_open=True)
         _num(self, "eps", 0, lo_open=True)
         _num(self, "min_samples", 1, integer=True)
         _num(self, "nms_radius", 0)

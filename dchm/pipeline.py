@@ -57,6 +57,7 @@ from .fusion import (
     height_filter,
 )
 from .geometry import ground_depth_map
+from .localisation import bearing_positions
 from .matching import match_labels
 from .plausibility import plausible_blobs, view_support
 from .segmentation import (
@@ -419,6 +420,14 @@ class Detector:
                                       for i in idx])
             ok[idx] = confirmed >= np.minimum(pc.min_views, seen)
         idx = np.nonzero(ok)[0]
+        if cc.position == "bearings" and idx.size:
+            cam_xy = np.stack([cam.center[:2] for cam in self.cameras])
+            centres[idx] = bearing_positions(
+                centres[idx], xy, g.view, cam_xy, lateral=cc.bearing_lateral,
+                depth_window=cc.bearing_depth_window, min_points=cc.bearing_min_points,
+                depth_weight=cc.bearing_depth_weight)[0]
+            ok[idx] = crop_to_area(centres[idx], self.calibration.ground, cc.ground_margin)
+            idx = np.nonzero(ok)[0]
         keep = idx[ground_nms(centres[idx], conf[idx], cc.nms_radius)]
         names = self.names
         dets = []
@@ -426,7 +435,8 @@ class Detector:
             c = clusters[i]
             counts = np.bincount(g.view[c.members], minlength=len(names))
             views = [names[v] for v in np.nonzero(counts >= cc.min_samples)[0]]
-            dets.append(Detection(float(c.centre[0]), float(c.centre[1]), float(conf[i]), views))
+            dets.append(Detection(float(centres[i, 0]), float(centres[i, 1]), float(conf[i]),
+                                  views))
         return dets
 
 

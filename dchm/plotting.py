@@ -328,7 +328,8 @@ def plot_diagnosis(
         bev_path = Path(tmp) / "bev.png"
         plot_bev(np.zeros((0, 2)) if gt_xy is None else gt_xy, detections_xy,
                  calibration.ground, bev_path, title=title, cameras=calibration,
-                 width_px=max(300, tiles.shape[0] * 2 // 3))
+                 width_px=max(900, tiles.shape[1] // 2))  # drawn large, then scaled:
+        # a BEV drawn at a strip of 6 tiles' height crams its title and legend
         bev = read_image(bev_path)
     h = tiles.shape[0]
     bw = max(1, int(round(bev.shape[1] * h / bev.shape[0])))

@@ -38,6 +38,7 @@ __all__ = [
     "nms",
     "components",
     "noise_floor",
+    "consensus_background",
     "make_segmenter",
 ]
 
@@ -131,11 +132,12 @@ class BackgroundSegmenter:
     def fit(self, backgrounds: Mapping[str, np.ndarray | Sequence[np.ndarray]]
             ) -> BackgroundSegmenter:
         """Seed the background of each named camera from one frame (H, W, 3) uint8 RGB or
-        several (a sequence or (T, H, W, 3) stack; per-pixel median). Returns self."""
+        several (a sequence or (T, H, W, 3) stack of footage, reduced by
+        :func:`consensus_background` with ``bg_seed_tolerance``). Returns self."""
         for name, bg in backgrounds.items():
             arr = np.asarray(bg)
             if arr.ndim == 4:
-                arr = np.median(arr, axis=0).astype(np.uint8)
+                arr = consensus_background(arr, self.config.bg_seed_tolerance)
             arr = _check_rgb(arr, f"background {name!r}")
             self.set_background(name, arr)
             self._history[name] = deque([arr] * self.config.bg_history,
@@ -331,6 +333,60 @@ def noise_floor(image: np.ndarray, background: np.ndarray | _BgStats) -> float:
     if not (np.isfinite(gain) and gain > 0.05):
         gain = 1.0
     return float(np.median(np.sqrt(((I / gain - B) ** 2).sum(axis=1))))
+
+
+def consensus_background(stack: np.ndarray | Sequence[np.ndarray], tolerance: float = 15.0,
+                         *, max_candidates: int = 12, choice_side: int = 480) -> np.ndarray:
+    """The empty site from footage: per pixel, the colour most samples agree on.
+
+    A per-pixel median needs the background in more than half of the samples; in a crowd
+    (the MultiviewX sample: 20 people in 10 frames) or where people stand still (Terrace)
+    it is not, and the median then returns a blend of people. Here each pixel takes the
+    largest group of samples within ``tolerance`` of one of them (people in different
+    frames wear different colours, the floor keeps its own) and returns that group's mean,
+    so the background only needs to be the most common colour.
+
+    The sample that anchors the group is chosen among ``max_candidates`` evenly spaced
+    samples on a copy scaled so that its longest side is ``choice_side`` pixels (the
+    group's mean is then taken at full resolution), which keeps a 25-frame seed at a few
+    seconds per camera.
+
+    stack: (T, H, W, 3) uint8 RGB frames (or a sequence of them). tolerance: RGB distance
+    (0-255 units) within which two samples agree. Returns (H, W, 3) uint8 RGB.
+    """
+    S = np.asarray(stack)
+    if S.ndim != 4 or S.shape[-1] != 3 or S.shape[0] == 0:
+        raise SegmentationError(f"consensus_background: expected a (T, H, W, 3) stack, got "
+                                f"shape {S.shape}")
+    T, H, W = S.shape[:3]
+    if T <= 2:
+        return np.median(S, axis=0).astype(np.uint8)
+    s = min(1.0, choice_side / max(H, W))
+    w, h = max(1, int(round(W * s))), max(1, int(round(H * s)))
+    small = (np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in S])
+             if (w, h) != (W, H) else S).astype(np.float32)
+    t2 = float(tolerance) ** 2
+    best = np.zeros((h, w), np.int64)
+    best_n = np.full((h, w), -1, np.int32)
+    for i in np.unique(np.linspace(0, T - 1, min(T, max_candidates)).astype(int)):
+        d = small - small[i]
+        n = ((d * d).sum(axis=-1) < t2).sum(axis=0, dtype=np.int32)
+        better = n > best_n
+        best[better] = i
+        best_n[better] = n[better]
+    if (w, h) != (W, H):
+        best = cv2.resize(best.astype(np.float32), (W, H),
+                          interpolation=cv2.INTER_NEAREST).astype(np.int64)
+    out = np.empty((H, W, 3), np.uint8)
+    rows = max(1, (1 << 22) // max(1, T * W * 3))      # about 16 MB of float32 at a time
+    for r0 in range(0, H, rows):
+        block = S[:, r0:r0 + rows].astype(np.float32)
+        ref = np.take_along_axis(block, best[None, r0:r0 + rows, :, None], axis=0)[0]
+        d = block - ref
+        close = ((d * d).sum(axis=-1) < t2)[..., None]
+        mean = (block * close).sum(axis=0) / np.maximum(close.sum(axis=0), 1)
+        out[r0:r0 + rows] = np.clip(np.rint(mean), 0, 255).astype(np.uint8)
+    return out
 
 
 def foreground_mask(image: np.ndarray, background: np.ndarray | _BgStats,

@@ -53,7 +53,7 @@ __all__ = [
     "Backend",
     "HttpBackend",
     "LocalBackend",
-    "median_backgrounds",
+    "footage_backgrounds",
     "scene_backgrounds",
     "gt_views",
     "diagnosis_plot",
@@ -78,7 +78,8 @@ class ReplayOptions:
     depth: ``"onnx"``, ``"cardboard"`` or ``"oracle"`` (the dataset's GT depth); ``None`` =
         the service's default.
     method: ``"dchm"`` or ``"footpoint"``.
-    background: ``"dataset"`` (the ``background/`` folder), ``"median"`` (per-camera median
+    background: ``"dataset"`` (the ``background/`` folder), ``"median"`` (the per-camera consensus,
+        :func:`footage_backgrounds`,
         of up to ``median_frames`` frames of the dataset), ``"online"`` (none sent: the
         service learns it), ``"auto"`` (dataset if present, else median).
     scene_id: scene id to register; default from the dataset folder name.
@@ -304,23 +305,28 @@ class LocalBackend:
         return dets, {**res.timings_ms, "total": (time.perf_counter() - t0) * 1000.0}
 
 
-def median_backgrounds(ds: Dataset, frames: list[int], max_frames: int = 25
-                       ) -> dict[str, np.ndarray]:
-    """Per-camera per-pixel median of up to ``max_frames`` evenly spaced frames.
+def footage_backgrounds(ds: Dataset, frames: list[int], max_frames: int = 25,
+                        tolerance: float | None = None) -> dict[str, np.ndarray]:
+    """Per-camera empty site from up to ``max_frames`` evenly spaced frames: per pixel the
+    colour most of them agree on (:func:`dchm.segmentation.consensus_background`, within
+    ``tolerance`` RGB units; default ``SegmentationConfig().bg_seed_tolerance``).
 
-    Returns camera name -> (H, W, 3) uint8 RGB. People who move between the frames vanish
-    from the median; people who stand still stay (then prefer a ``background/`` folder).
+    Returns camera name -> (H, W, 3) uint8 RGB. People who move between the frames vanish;
+    the floor only needs to be the most common colour at each pixel, not the majority.
     """
+    from dchm.config import SegmentationConfig
     from dchm.imageio import read_image
+    from dchm.segmentation import consensus_background
 
     if not frames:
-        raise ReplayError(f"{ds.root}: no frames to take a median background from")
+        raise ReplayError(f"{ds.root}: no frames to take a background from")
+    tol = SegmentationConfig().bg_seed_tolerance if tolerance is None else float(tolerance)
     idx = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).astype(int))
     pick = [frames[i] for i in idx]
     out: dict[str, np.ndarray] = {}
     for name in ds.calibration.names:
         stack = np.stack([read_image(ds.image_path(name, f)) for f in pick])
-        out[name] = np.median(stack, axis=0).astype(np.uint8)
+        out[name] = consensus_background(stack, tol)
     return out
 
 
@@ -335,7 +341,7 @@ def scene_backgrounds(ds: Dataset, source: BackgroundSource, max_frames: int = 2
             return bgs
         if source == "dataset":
             raise ReplayError(f"{ds.root}: --background dataset needs a background/ folder")
-    return median_backgrounds(ds, ds.frames, max_frames)
+    return footage_backgrounds(ds, ds.frames, max_frames)
 
 
 def default_scene_id(ds: Dataset) -> str:

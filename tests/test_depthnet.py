@@ -98,7 +98,11 @@ def test_make_input_cardboard_channel_matches_dchm(look_at_camera):
         make_input(img, gd, mask, CARD)
     x = make_input(img, gd, mask, CARD, cam)
     assert x.shape == (6, 32, 48)
-    want = cardboard_depth(mask, gd, 3, cam=cam, half_width=0.25, offset=0.15)
+    from dchm.config import DepthConfig
+
+    dc = DepthConfig()   # make_input takes the detector's default cardboard settings
+    want = cardboard_depth(mask, gd, dc.cardboard_window, cam=cam,
+                           half_width=dc.cardboard_half_width, offset=dc.cardboard_offset)
     assert want.max() > 0
     import cv2
 

@@ -20,7 +20,7 @@ from service.replay import (
     LocalBackend,
     ReplayError,
     ReplayOptions,
-    median_backgrounds,
+    footage_backgrounds,
     replay,
     scene_backgrounds,
 )
@@ -112,7 +112,7 @@ def test_failed_frame_is_retried_once_then_reported(scene: Dataset) -> None:
 
 
 def test_median_background_recovers_the_empty_site(scene: Dataset) -> None:
-    med = median_backgrounds(scene, scene.frames)
+    med = footage_backgrounds(scene, scene.frames)
     bgs = scene.backgrounds()
     for name in scene.calibration.names:
         assert med[name].shape == (H, W, 3) and med[name].dtype == np.uint8

@@ -12,6 +12,7 @@ from dchm.segmentation import (
     SegmentationError,
     YoloSegDecoder,
     components,
+    consensus_background,
     letterbox,
     make_segmenter,
     nms,
@@ -77,6 +78,53 @@ def test_min_area_and_components() -> None:
     lab = components(fg, min_area_px=20)
     assert sorted(np.unique(lab).tolist()) == [0, 1, 2]
     assert lab[6, 6] == 0 and lab[30, 55] != lab[30, 85]
+
+
+def _crowded_footage(T: int = 10, seed: int = 0, textured: bool = True
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T, H, W, 3) frames of the background with people over the middle patch in 7 of
+    every 10 frames (random colours per pixel, or one colour per frame); the patch's
+    pixels, and the background."""
+    bg = _background()
+    rng = np.random.default_rng(seed)
+    frames = np.repeat(bg[None], T, axis=0)
+    patch = (slice(20, 70), slice(40, 120))
+    for t in range(T):
+        if t % 10 < 7:      # the floor is seen in only 3 frames of 10 there
+            frames[t][patch] = rng.integers(0, 256, (50, 80, 3) if textured else 3)
+    return frames, bg, np.zeros((H, W), bool)
+
+
+def test_consensus_background_needs_the_floor_only_most_often_not_mostly() -> None:
+    frames, bg, _ = _crowded_footage()
+    got = consensus_background(frames, 15.0)
+    assert got.shape == (H, W, 3) and got.dtype == np.uint8
+    err = np.abs(got.astype(int) - bg.astype(int)).max(axis=2)
+    # exact but where two people's random colours happened to agree as well
+    assert (err == 0).mean() > 0.99 and np.percentile(err, 99.5) <= 15
+    # the per-pixel median blends the people in (the reason for the consensus)
+    med = np.median(frames, axis=0).astype(np.uint8)
+    err = np.abs(med.astype(int) - bg.astype(int)).sum(axis=2)
+    assert (err[20:70, 40:120] > 15).mean() > 0.5
+
+
+def test_consensus_background_chooses_at_a_coarse_size_and_averages_at_full_size() -> None:
+    frames, bg, _ = _crowded_footage(textured=False)
+    noisy = np.clip(frames.astype(int) + np.random.default_rng(1).integers(
+        -3, 4, frames.shape), 0, 255).astype(np.uint8)
+    got = consensus_background(noisy, 15.0, choice_side=40, max_candidates=4)
+    err = np.abs(got.astype(int) - bg.astype(int)).max(axis=2)
+    assert np.percentile(err, 99) <= 3          # the mean of the agreeing samples
+    with pytest.raises(SegmentationError, match="stack"):
+        consensus_background(frames[0], 15.0)
+    two = consensus_background(frames[:2], 15.0)  # too few to vote: the median
+    np.testing.assert_array_equal(two, np.median(frames[:2], axis=0).astype(np.uint8))
+
+
+def test_fit_with_a_stack_takes_the_consensus() -> None:
+    frames, bg, _ = _crowded_footage(textured=False)
+    seg = BackgroundSegmenter().fit({"C1": frames})
+    np.testing.assert_array_equal(seg.background("C1", H, W), bg.astype(np.float32))
 
 
 def test_fit_with_a_stack_uses_the_median() -> None:

@@ -21,7 +21,8 @@
 Training inputs are the images, the calibration and the label-free masks only. Masks come
 from :class:`dchm.segmentation.BackgroundSegmenter` with ``DetectorConfig().segmentation``
 (the service's), fitted on the dataset's ``background/`` frames when present, else on the
-per-camera median of evenly spaced training frames. Per loop, without labels:
+per-camera consensus (the colour most frames agree on) of evenly spaced training
+frames. Per loop, without labels:
 
 * ``valid_fraction``: fraction of training-mask pixels with valid pseudo-depth;
 * ``gaussians_initial_per_frame`` / ``gaussians_final_per_frame``, ``frames_skipped``
@@ -136,7 +137,7 @@ def fit_segmenter(ds, frames: Sequence[int], *,  # type: ignore[no-untyped-def]
                   background_frames: int = 25):
     """The service's background model (:class:`dchm.segmentation.BackgroundSegmenter` with
     ``DetectorConfig().segmentation``), fitted on the dataset's ``background/`` frames when
-    present, else on the per-camera median of up to ``background_frames`` evenly spaced
+    present, else on the per-camera consensus of up to ``background_frames`` evenly spaced
     training frames (what ``dchm replay`` registers: a site has footage, not empty frames).
     """
     from dchm.config import DetectorConfig
@@ -154,7 +155,7 @@ def fit_segmenter(ds, frames: Sequence[int], *,  # type: ignore[no-untyped-def]
         for name, img in ds.load_frame(f).images.items():
             stacks.setdefault(name, []).append(img)
     seg.fit({n: np.stack(v) for n, v in stacks.items()})
-    log.info("segmenter: fitted on the median of %d training frames", len(pick))
+    log.info("segmenter: fitted on the consensus of %d training frames", len(pick))
     return seg
 
 

@@ -30,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=METHODS, default="dchm")
     p.add_argument("--background", choices=["auto", "dataset", "median", "online"],
                    default="auto", help="background frames to register: the dataset's "
-                   "background/ folder, a per-camera median of its frames, none (online), or "
+                   "background/ folder, the per-camera consensus of its frames (the colour most "
+                   "frames agree on), none (online), or "
                    "auto = dataset if present else median")
     p.add_argument("--config", default=None, help="DetectorConfig overrides, JSON")
     p.add_argument("--model", default=None, help="ONNX depth model for --local (default: the "

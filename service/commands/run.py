@@ -4,7 +4,7 @@
     dchm run --calibration cal.json --sources sources.json [--scene ID] [--tracks T.txt]
 
 The site (calibration, background frames) comes from a dataset folder (its
-``calibration.json`` and ``background/`` folder, else a per-camera median of its frames)
+``calibration.json`` and ``background/`` folder, else the per-camera consensus of its frames)
 or from ``--calibration`` (the background model is then learned online). The stream runs in
 this process, through the same code as the service's ``POST /scenes/{id}/streams``; a
 progress line on stderr says frame sets done, skipped, people, tracks, latency and any
