@@ -299,6 +299,13 @@ def plot_camera_overlay(
 
 
 
+def _bev_width(ground: GroundArea, height: int) -> int:
+    """BEV width (pixels) that fills ``height`` for this ground's aspect: a wide ground
+    (MultiviewX, 25 x 16 m) drawn as narrow as a tall one crams its title and legend."""
+    gw, gh = ground.size
+    return max(300, int(round(height * max(2 / 3, gw / max(gh, 1e-6)))))
+
+
 def plot_diagnosis(
     images: Mapping[str, np.ndarray],
     calibration: Calibration,
@@ -328,8 +335,7 @@ def plot_diagnosis(
         bev_path = Path(tmp) / "bev.png"
         plot_bev(np.zeros((0, 2)) if gt_xy is None else gt_xy, detections_xy,
                  calibration.ground, bev_path, title=title, cameras=calibration,
-                 width_px=max(900, tiles.shape[1] // 2))  # drawn large, then scaled:
-        # a BEV drawn at a strip of 6 tiles' height crams its title and legend
+                 width_px=_bev_width(calibration.ground, tiles.shape[0]))
         bev = read_image(bev_path)
     h = tiles.shape[0]
     bw = max(1, int(round(bev.shape[1] * h / bev.shape[0])))

@@ -336,7 +336,7 @@ def noise_floor(image: np.ndarray, background: np.ndarray | _BgStats) -> float:
 
 
 def consensus_background(stack: np.ndarray | Sequence[np.ndarray], tolerance: float = 15.0,
-                         *, max_candidates: int = 12, choice_side: int = 480) -> np.ndarray:
+                         *, max_candidates: int = 12, work_side: int = 640) -> np.ndarray:
     """The empty site from footage: per pixel, the colour most samples agree on.
 
     A per-pixel median needs the background in more than half of the samples; in a crowd
@@ -346,10 +346,11 @@ def consensus_background(stack: np.ndarray | Sequence[np.ndarray], tolerance: fl
     frames wear different colours, the floor keeps its own) and returns that group's mean,
     so the background only needs to be the most common colour.
 
-    The sample that anchors the group is chosen among ``max_candidates`` evenly spaced
-    samples on a copy scaled so that its longest side is ``choice_side`` pixels (the
-    group's mean is then taken at full resolution), which keeps a 25-frame seed at a few
-    seconds per camera.
+    The anchor of each group is one of ``max_candidates`` evenly spaced samples. The work
+    is done on frames scaled so that their longest side is ``work_side`` pixels (the
+    detector's processing resolution, ``FusionConfig.max_side``, at which the background
+    is used) and the result is scaled back, which keeps a 25-frame seed at a second or two
+    per camera.
 
     stack: (T, H, W, 3) uint8 RGB frames (or a sequence of them). tolerance: RGB distance
     (0-255 units) within which two samples agree. Returns (H, W, 3) uint8 RGB.
@@ -361,7 +362,7 @@ def consensus_background(stack: np.ndarray | Sequence[np.ndarray], tolerance: fl
     T, H, W = S.shape[:3]
     if T <= 2:
         return np.median(S, axis=0).astype(np.uint8)
-    s = min(1.0, choice_side / max(H, W))
+    s = min(1.0, work_side / max(H, W))
     w, h = max(1, int(round(W * s))), max(1, int(round(H * s)))
     small = (np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in S])
              if (w, h) != (W, H) else S).astype(np.float32)
@@ -374,18 +375,13 @@ def consensus_background(stack: np.ndarray | Sequence[np.ndarray], tolerance: fl
         better = n > best_n
         best[better] = i
         best_n[better] = n[better]
+    ref = np.take_along_axis(small, best[None, :, :, None], axis=0)[0]
+    d = small - ref
+    close = ((d * d).sum(axis=-1) < t2)[..., None]
+    mean = (small * close).sum(axis=0) / np.maximum(close.sum(axis=0), 1)
+    out = np.clip(np.rint(mean), 0, 255).astype(np.uint8)
     if (w, h) != (W, H):
-        best = cv2.resize(best.astype(np.float32), (W, H),
-                          interpolation=cv2.INTER_NEAREST).astype(np.int64)
-    out = np.empty((H, W, 3), np.uint8)
-    rows = max(1, (1 << 22) // max(1, T * W * 3))      # about 16 MB of float32 at a time
-    for r0 in range(0, H, rows):
-        block = S[:, r0:r0 + rows].astype(np.float32)
-        ref = np.take_along_axis(block, best[None, r0:r0 + rows, :, None], axis=0)[0]
-        d = block - ref
-        close = ((d * d).sum(axis=-1) < t2)[..., None]
-        mean = (block * close).sum(axis=0) / np.maximum(close.sum(axis=0), 1)
-        out[r0:r0 + rows] = np.clip(np.rint(mean), 0, 255).astype(np.uint8)
+        out = cv2.resize(out, (W, H), interpolation=cv2.INTER_LINEAR)
     return out
 
 

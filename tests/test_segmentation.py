@@ -108,13 +108,14 @@ def test_consensus_background_needs_the_floor_only_most_often_not_mostly() -> No
     assert (err[20:70, 40:120] > 15).mean() > 0.5
 
 
-def test_consensus_background_chooses_at_a_coarse_size_and_averages_at_full_size() -> None:
+def test_consensus_background_works_at_a_smaller_size_and_scales_back() -> None:
     frames, bg, _ = _crowded_footage(textured=False)
     noisy = np.clip(frames.astype(int) + np.random.default_rng(1).integers(
         -3, 4, frames.shape), 0, 255).astype(np.uint8)
-    got = consensus_background(noisy, 15.0, choice_side=40, max_candidates=4)
+    got = consensus_background(noisy, 15.0, work_side=80, max_candidates=4)
+    assert got.shape == (H, W, 3)
     err = np.abs(got.astype(int) - bg.astype(int)).max(axis=2)
-    assert np.percentile(err, 99) <= 3          # the mean of the agreeing samples
+    assert np.percentile(err, 90) <= 6          # the agreeing samples' mean, scaled back
     with pytest.raises(SegmentationError, match="stack"):
         consensus_background(frames[0], 15.0)
     two = consensus_background(frames[:2], 15.0)  # too few to vote: the median
