@@ -419,7 +419,10 @@ class NoisyFootageConfig:
     min_confirmations, confirm_weight, filter_dilation: the fusion filter then used
         (:class:`FusionConfig` fields of the same names).
     min_confidence, nms_radius: the clustering thresholds then used
-        (:class:`ClusteringConfig` fields of the same names).
+        (:class:`ClusteringConfig` fields of the same names). nms_radius was 0.7 against
+        duplicates from views that disagree on the distance; bearing positions bring those
+        together, and 0.45 merges fewer neighbours (terrace-dev, every other frame,
+        cardboard: MODA 72.6 against 70.6).
     drop_cut_bottom: blobs that touch the image's bottom row give no points (their feet are
         out of the picture, so cardboard depth places them too near the camera); the other
         views place those people. Off: on terrace-dev it halved the offset errors (28 -> 16)
@@ -433,7 +436,7 @@ class NoisyFootageConfig:
     confirm_weight: float = 0.0
     filter_dilation: int = 3
     min_confidence: float = 0.2
-    nms_radius: float = 0.7
+    nms_radius: float = 0.45
     drop_cut_bottom: bool = False
 
     def __post_init__(self) -> None:

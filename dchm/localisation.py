@@ -30,7 +30,8 @@ __all__ = ["bearing_positions"]
 def bearing_positions(centres: np.ndarray, points_xy: np.ndarray, point_view: np.ndarray,
                       cam_xy: np.ndarray, *, lateral: float = 0.3, depth_window: float = 1.0,
                       min_points: int = 8, depth_weight: float = 0.05,
-                      iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                      iterations: int = 2, max_points: int = 800
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Refine detection positions by intersecting the views' bearing lines.
 
     Parameters
@@ -44,6 +45,7 @@ def bearing_positions(centres: np.ndarray, points_xy: np.ndarray, point_view: np
     min_points: fewest evidence points for a view to take part.
     depth_weight: weight of the views' distances against their bearings (unitless, > 0).
     iterations: refinement rounds.
+    max_points: each view's points are thinned evenly to at most this many (speed).
 
     Returns
     -------
@@ -57,40 +59,52 @@ def bearing_positions(centres: np.ndarray, points_xy: np.ndarray, point_view: np
     used = np.zeros(x.shape[0], np.int64)
     if x.shape[0] == 0 or pts.shape[0] == 0:
         return x, used
-    # per view: polar coordinates of its points around the camera
-    polar = []
+    # per view: its points relative to the camera (evenly thinned to ``max_points``: the
+    # medians need hundreds, not tens of thousands)
+    views = []
     for v in range(cams.shape[0]):
         sel = np.nonzero(pv == v)[0]
+        if sel.size > max_points:
+            sel = sel[np.linspace(0, sel.size - 1, max_points).astype(np.int64)]
         rel = pts[sel] - cams[v]
-        polar.append((np.hypot(rel[:, 0], rel[:, 1]), np.arctan2(rel[:, 1], rel[:, 0])))
+        views.append((np.hypot(rel[:, 0], rel[:, 1]), rel))
+    K = x.shape[0]
     for _ in range(max(1, int(iterations))):
-        used[:] = 0
-        new = x.copy()
-        for k in range(x.shape[0]):
-            A = np.zeros((2, 2))
-            b = np.zeros(2)
-            n_views = 0
-            for v, (r, th) in enumerate(polar):
-                if r.size < min_points:
-                    continue
-                rel0 = x[k] - cams[v]
-                r0 = float(np.hypot(*rel0))
-                if r0 < 1e-6:
-                    continue
-                th0 = float(np.arctan2(rel0[1], rel0[0]))
-                dth = np.angle(np.exp(1j * (th - th0)))
-                near = (np.abs(dth) * r0 < lateral) & (np.abs(r - r0) < depth_window)
-                if int(near.sum()) < min_points:
-                    continue
-                bearing = th0 + float(np.median(dth[near]))
-                dist = float(np.median(r[near]))
-                d = np.array([np.cos(bearing), np.sin(bearing)])
-                n = np.array([-d[1], d[0]])
-                A += np.outer(n, n) + depth_weight * np.outer(d, d)
-                b += n * float(n @ cams[v]) + depth_weight * d * (float(d @ cams[v]) + dist)
-                n_views += 1
-            if n_views:
-                new[k] = np.linalg.solve(A, b)
-                used[k] = n_views
-        x = new
+        A = np.zeros((K, 2, 2))
+        b = np.zeros((K, 2))
+        used = np.zeros(K, np.int64)
+        for v, (r, rel) in enumerate(views):
+            if r.size < min_points:
+                continue
+            rel0 = x - cams[v]
+            r0 = np.hypot(rel0[:, 0], rel0[:, 1])
+            d0 = rel0 / np.maximum(r0, 1e-9)[:, None]                       # (K, 2)
+            ang = np.arctan2(d0[:, :1] * rel[None, :, 1] - d0[:, 1:] * rel[None, :, 0],
+                             d0 @ rel.T)                                    # (K, N) rad
+            near = (np.abs(ang) * r0[:, None] < lateral) & (
+                np.abs(r[None, :] - r0[:, None]) < depth_window)
+            ok = (near.sum(axis=1) >= min_points) & (r0 > 1e-6)
+            if not ok.any():
+                continue
+            k = np.nonzero(ok)[0]
+            bearing = np.arctan2(d0[k, 1], d0[k, 0]) + _masked_median(ang[k], near[k])
+            dist = _masked_median(np.broadcast_to(r, (k.size, r.size)), near[k])
+            d = np.stack([np.cos(bearing), np.sin(bearing)], axis=1)          # (k, 2)
+            n = np.stack([-d[:, 1], d[:, 0]], axis=1)
+            A[k] += n[:, :, None] * n[:, None, :] + depth_weight * d[:, :, None] * d[:, None, :]
+            b[k] += n * (n @ cams[v])[:, None] + depth_weight * d * (d @ cams[v] + dist)[:, None]
+            used[k] += 1
+        have = used > 0
+        if have.any():
+            x = x.copy()
+            x[have] = np.linalg.solve(A[have], b[have][:, :, None])[:, :, 0]
     return x, used
+
+
+def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Row medians of ``values`` (K, N) over the entries where ``mask`` (K, N) holds (each
+    row has at least one)."""
+    v = np.sort(np.where(mask, values, np.inf), axis=1)
+    c = mask.sum(axis=1)
+    rows = np.arange(v.shape[0])
+    return 0.5 * (v[rows, (c - 1) // 2] + v[rows, c // 2])
