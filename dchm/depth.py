@@ -14,6 +14,7 @@ view's (H, W) int32 label image.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from collections.abc import Mapping
@@ -25,7 +26,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d
 
 from .calibration import Camera
-from .config import DepthConfig
+from .config import ConfigError, DepthConfig
 from .geometry import backproject, pixel_rays
 
 __all__ = [
@@ -34,6 +35,7 @@ __all__ = [
     "CardboardDepth",
     "OracleDepth",
     "OnnxDepth",
+    "card_cardboard",
     "ModelCard",
     "load_card",
     "ground_median_scale",
@@ -273,6 +275,23 @@ def load_card(model_path: str | Path) -> ModelCard:
     return ModelCard(card)
 
 
+def card_cardboard(card: Mapping[str, Any], config: DepthConfig) -> DepthConfig:
+    """``config`` with the cardboard settings a network was trained with, when its card
+    records them (field ``cardboard``: ``window``, ``half_width``, ``offset``), so that its
+    cardboard input channel means what it meant in training whatever the detector's own
+    cardboard depth uses. A card without the field takes ``config`` as it is."""
+    cb = card.get("cardboard")
+    if not isinstance(cb, Mapping):
+        return config
+    try:
+        return dataclasses.replace(
+            config, cardboard_window=int(cb.get("window", config.cardboard_window)),
+            cardboard_half_width=float(cb.get("half_width", config.cardboard_half_width)),
+            cardboard_offset=float(cb.get("offset", config.cardboard_offset)))
+    except (TypeError, ValueError, ConfigError) as exc:
+        raise DepthError(f"model card: field 'cardboard' is not valid: {exc}") from None
+
+
 def view_cardboard(mask: np.ndarray, ground_depth: np.ndarray, cam: Camera,
                    depth_config: DepthConfig | None = None) -> np.ndarray:
     """:func:`cardboard_depth` with the settings of ``depth_config`` (H, W) metres."""
@@ -394,7 +413,7 @@ class OnnxDepth:
             raise DepthError(f"depth model not found: {path}")
         self.path = path
         self.card = load_card(path)
-        self.config = config or DepthConfig()
+        self.config = card_cardboard(self.card, config or DepthConfig())
         so = ort.SessionOptions()
         so.intra_op_num_threads = 2
         self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])

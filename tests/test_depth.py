@@ -289,3 +289,35 @@ def test_refine_full_resolution_carries_the_ratio_onto_the_full_res_cardboard() 
     np.testing.assert_allclose(out[:, :3], card_full[:, :3] * 1.2, rtol=1e-5)
     # Without full-res cardboard: the upsampled network output.
     np.testing.assert_allclose(out[:, 6:], 9.0, rtol=1e-6)
+
+
+def test_onnx_cardboard_channel_keeps_the_settings_the_card_records(tmp_path: Path) -> None:
+    from dchm.depth import view_cardboard
+
+    cam = _camera()
+    gd = ground_depth_map(cam, GroundArea((-20, 20), (-5, 40)))
+    path = _write_model(tmp_path, channel=5, mul=1.0, output="metric", depth_scale=1.0,
+                        extra=["ground_depth", "mask", "cardboard"])
+    mask = np.zeros((H, W), np.int32)
+    mask[20:50, 30:40] = 1
+    img = np.zeros((H, W, 3), np.uint8)
+    cfg = DepthConfig(cardboard_offset=0.0, full_res_refine=False)
+    plain = OnnxDepth(path, cfg)              # no "cardboard" field: the detector's settings
+    assert plain.config.cardboard_offset == 0.0
+    card = json.loads(path.with_suffix(".json").read_text())
+    card["cardboard"] = {"window": 3, "half_width": 0.25, "offset": 0.5}
+    path.with_suffix(".json").write_text(json.dumps(card))
+    trained = OnnxDepth(path, cfg)
+    assert trained.config.cardboard_offset == 0.5 and trained.config.cardboard_window == 3
+    # the network's cardboard input is the card's board, 0.5 m farther than the detector's
+    near = view_cardboard(mask, gd, cam, cfg)
+    far = view_cardboard(mask, gd, cam, trained.config)
+    on = (near > 0) & (far > 0)
+    assert on.any() and np.all(far[on] > near[on])
+    x_plain = plain.prepare(img, gd, mask, cam)[0, 5]
+    x_trained = trained.prepare(img, gd, mask, cam)[0, 5]
+    assert x_trained.max() > x_plain.max()
+    card["cardboard"] = {"offset": "far"}
+    path.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(DepthError, match="cardboard"):
+        OnnxDepth(path, cfg)

@@ -49,6 +49,12 @@ def test_onnx_matches_torch(tmp_path, extra):
     assert card["output"] == "metric"
     assert card["name"] == "m"
     assert card["parameters"] == sum(p.numel() for p in net.parameters())
+    from dchm.config import DepthConfig
+
+    dc = DepthConfig()   # the cardboard channel's settings in training, for the service
+    assert card["cardboard"] == {"window": dc.cardboard_window,
+                                 "half_width": dc.cardboard_half_width,
+                                 "offset": dc.cardboard_offset}
 
 
 def test_export_rejects_bad_suffix(tmp_path):

@@ -52,7 +52,18 @@ def base_card(net: nn.Module, name: str) -> dict[str, Any]:
             "net_config": cfg.to_dict(),
         },
         "parameters": count_parameters(net),
+        # the cardboard input channel's settings in training (DepthConfig() at export):
+        # the service builds that channel the same way even if its own defaults change
+        "cardboard": _cardboard_settings(),
     }
+
+
+def _cardboard_settings() -> dict[str, float]:
+    from dchm.config import DepthConfig
+
+    dc = DepthConfig()
+    return {"window": dc.cardboard_window, "half_width": dc.cardboard_half_width,
+            "offset": dc.cardboard_offset}
 
 
 def export_onnx(net: nn.Module, path: str | Path, card: dict[str, Any] | None = None,
