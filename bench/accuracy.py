@@ -10,7 +10,8 @@ each with background segmentation (fitted on the scene's empty ``background/`` f
 with given (ground-truth) masks. Columns = MODA, MODP, precision, recall (0.5 m, MVDet
 protocol) plus the mean detector time per frame set. Then the same rows (background
 segmentation only; there are no GT masks or depth) on the MultiviewX sample, with the
-background = per-camera median of its 10 frames and ``annotation_offset=1``.
+background = per-camera consensus of its 10 frames (as ``dchm replay`` seeds it) and
+``annotation_offset=1``.
 
 The table is printed as markdown and written to ``OUT/accuracy.md`` (+ ``accuracy.json``).
 """
@@ -206,12 +207,13 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_multiviewx and mvx_path.is_dir():
         mds = Dataset.open(mvx_path, annotation_offset=1)
         frames = [f for f in mds.frames if _has_gt(mds, f)]
-        stacks = {n: np.median(np.stack([mds.load_frame(f).images[n] for f in mds.frames]),
-                               axis=0).astype(np.uint8) for n in mds.calibration.names}
+        from service.replay import footage_backgrounds
+
+        stacks = footage_backgrounds(mds, mds.frames)   # as `dchm replay` seeds it
         mrows = [(d, "background") for d in depths if d != "oracle"]
         mvx = run_rows(mds, frames, make_detectors(mds, stacks, model, config, mrows))
         parts.append(table(f"MultiviewX sample: 6 cameras, {len(frames)} frame sets, "
-                           "1920x1080, background = median of its frames", mvx))
+                           "1920x1080, background = consensus of its frames", mvx))
         record["multiviewx"] = {f"{d}/{s}": v for (d, s), v in mvx.items()}
 
     text = "\n\n".join(parts) + "\n"
