@@ -316,6 +316,10 @@ class ClusteringConfig:
     bearing_min_points: fewest evidence points for a view to take part.
     bearing_depth_weight: weight of the views' distances against their bearings
         (unitless).
+    bearing_iterations: refinement rounds of the bearing positions.
+    bearing_max_points: each view's points are thinned evenly to at most this many for the
+        bearing medians (points; speed: the cluster stage costs about 25 ms more on 7 views
+        at 800).
     """
 
     tau_cluster: int = 10
@@ -332,6 +336,8 @@ class ClusteringConfig:
     bearing_depth_window: float = 1.0
     bearing_min_points: int = 8
     bearing_depth_weight: float = 0.05
+    bearing_iterations: int = 2
+    bearing_max_points: int = 800
 
     def __post_init__(self) -> None:
         _num(self, "tau_cluster", 0, integer=True)
@@ -340,6 +346,8 @@ class ClusteringConfig:
         _num(self, "bearing_depth_window", 0, lo_open=True)
         _num(self, "bearing_min_points", 1, integer=True)
         _num(self, "bearing_depth_weight", 0, lo_open=True)
+        _num(self, "bearing_iterations", 1, 100, integer=True)
+        _num(self, "bearing_max_points", 1, integer=True)
         _num(self, "eps", 0, lo_open=True)
         _num(self, "min_samples", 1, integer=True)
         _num(self, "nms_radius", 0)

@@ -149,6 +149,8 @@ class Detector:
             rw, rh = processing_size(cam.width, cam.height, mcfg.render_max_side)
             self.render_cameras.append(cam.resized(rw, rh))
             self.ground_depth.append(ground_depth_map(pc, calibration.ground))
+        #: (V, 2) camera centres dropped onto the ground, metres (bearing positions)
+        self.camera_ground_xy = np.stack([c.center[:2] for c in calibration.cameras])
 
     @property
     def names(self) -> list[str]:
@@ -421,11 +423,11 @@ class Detector:
             ok[idx] = confirmed >= np.minimum(pc.min_views, seen)
         idx = np.nonzero(ok)[0]
         if cc.position == "bearings" and idx.size:
-            cam_xy = np.stack([cam.center[:2] for cam in self.cameras])
             centres[idx] = bearing_positions(
-                centres[idx], xy, g.view, cam_xy, lateral=cc.bearing_lateral,
+                centres[idx], xy, g.view, self.camera_ground_xy, lateral=cc.bearing_lateral,
                 depth_window=cc.bearing_depth_window, min_points=cc.bearing_min_points,
-                depth_weight=cc.bearing_depth_weight)[0]
+                depth_weight=cc.bearing_depth_weight, iterations=cc.bearing_iterations,
+                max_points=cc.bearing_max_points)[0]
             ok[idx] = crop_to_area(centres[idx], self.calibration.ground, cc.ground_margin)
             idx = np.nonzero(ok)[0]
         keep = idx[ground_nms(centres[idx], conf[idx], cc.nms_radius)]

@@ -69,3 +69,7 @@ def test_position_settings_are_checked() -> None:
         ClusteringConfig(bearing_lateral=0.0)
     with pytest.raises(ConfigError, match="bearing_min_points"):
         ClusteringConfig(bearing_min_points=0)
+    with pytest.raises(ConfigError, match="bearing_iterations"):
+        ClusteringConfig(bearing_iterations=0)
+    with pytest.raises(ConfigError, match="bearing_max_points"):
+        ClusteringConfig(bearing_max_points=0)
