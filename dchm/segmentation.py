@@ -25,7 +25,7 @@ from typing import Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from .config import SegmentationConfig
+from .config import FusionConfig, SegmentationConfig
 
 __all__ = [
     "SegmentationError",
@@ -336,7 +336,8 @@ def noise_floor(image: np.ndarray, background: np.ndarray | _BgStats) -> float:
 
 
 def consensus_background(stack: np.ndarray | Sequence[np.ndarray], tolerance: float = 15.0,
-                         *, max_candidates: int = 12, work_side: int = 640) -> np.ndarray:
+                         *, max_candidates: int = 12,
+                         work_side: int = FusionConfig.max_side) -> np.ndarray:
     """The empty site from footage: per pixel, the colour most samples agree on.
 
     A per-pixel median needs the background in more than half of the samples; in a crowd

@@ -306,33 +306,41 @@ class LocalBackend:
 
 
 def footage_backgrounds(ds: Dataset, frames: list[int], max_frames: int = 25,
-                        tolerance: float | None = None) -> dict[str, np.ndarray]:
+                        config: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
     """Per-camera empty site from up to ``max_frames`` evenly spaced frames: per pixel the
-    colour most of them agree on (:func:`dchm.segmentation.consensus_background`, within
-    ``tolerance`` RGB units; default ``SegmentationConfig().bg_seed_tolerance``).
+    colour most of them agree on (:func:`dchm.segmentation.consensus_background`, with the
+    tolerance ``segmentation.bg_seed_tolerance`` and the processing size
+    ``fusion.max_side`` of the DetectorConfig overrides ``config``, as the scene will run;
+    overrides that do not parse leave the defaults, and registration reports them).
 
     Returns camera name -> (H, W, 3) uint8 RGB. People who move between the frames vanish;
     the floor only needs to be the most common colour at each pixel, not the majority.
     """
-    from dchm.config import SegmentationConfig
+    from dchm.config import ConfigError, DetectorConfig
     from dchm.imageio import read_image
     from dchm.segmentation import consensus_background
 
     if not frames:
         raise ReplayError(f"{ds.root}: no frames to take a background from")
-    tol = SegmentationConfig().bg_seed_tolerance if tolerance is None else float(tolerance)
+    try:
+        cfg = DetectorConfig.from_dict(config)
+    except (ConfigError, TypeError, ValueError):
+        cfg = DetectorConfig()
     idx = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).astype(int))
     pick = [frames[i] for i in idx]
     out: dict[str, np.ndarray] = {}
     for name in ds.calibration.names:
         stack = np.stack([read_image(ds.image_path(name, f)) for f in pick])
-        out[name] = consensus_background(stack, tol)
+        out[name] = consensus_background(stack, cfg.segmentation.bg_seed_tolerance,
+                                         work_side=cfg.fusion.max_side)
     return out
 
 
-def scene_backgrounds(ds: Dataset, source: BackgroundSource, max_frames: int = 25
+def scene_backgrounds(ds: Dataset, source: BackgroundSource, max_frames: int = 25,
+                      config: Mapping[str, Any] | None = None
                       ) -> dict[str, np.ndarray] | None:
-    """The background frames to register for ``source`` (``None`` for ``online``)."""
+    """The background frames to register for ``source`` (``None`` for ``online``);
+    ``config``: the scene's DetectorConfig overrides (:func:`footage_backgrounds`)."""
     if source == "online":
         return None
     if source in ("dataset", "auto"):
@@ -341,7 +349,7 @@ def scene_backgrounds(ds: Dataset, source: BackgroundSource, max_frames: int = 2
             return bgs
         if source == "dataset":
             raise ReplayError(f"{ds.root}: --background dataset needs a background/ folder")
-    return footage_backgrounds(ds, ds.frames, max_frames)
+    return footage_backgrounds(ds, ds.frames, max_frames, config)
 
 
 def default_scene_id(ds: Dataset) -> str:
@@ -373,7 +381,7 @@ def replay(ds: Dataset, backend: Backend, options: ReplayOptions | None = None,
     if not frames:
         raise ReplayError(f"{ds.root}: split {opts.split!r} has no frames")
     scene_id = opts.scene_id or default_scene_id(ds)
-    backgrounds = (scene_backgrounds(ds, opts.background, opts.median_frames)
+    backgrounds = (scene_backgrounds(ds, opts.background, opts.median_frames, opts.config)
                    if opts.segmenter == "background" else None)
     backend.register(scene_id, ds.calibration, backgrounds, opts)
     annotated = set(ds.annotated_frames)

@@ -121,6 +121,18 @@ def test_median_background_recovers_the_empty_site(scene: Dataset) -> None:
         assert np.array_equal(med[name][person_free], bgs[name][person_free])
 
 
+def test_footage_background_follows_the_scene_config(scene: Dataset) -> None:
+    plain = footage_backgrounds(scene, scene.frames)
+    # the seed is worked at the scene's processing size, as the scene will run
+    small = footage_backgrounds(scene, scene.frames, config={"fusion": {"max_side": 64}})
+    name = scene.calibration.names[0]
+    assert small[name].shape == plain[name].shape
+    assert not np.array_equal(small[name], plain[name])
+    # overrides that do not parse leave the defaults (registration reports them)
+    bad = footage_backgrounds(scene, scene.frames, config={"fusion": {"max_side": "big"}})
+    assert all(np.array_equal(bad[n], plain[n]) for n in scene.calibration.names)
+
+
 def test_replay_refusals(scene: Dataset) -> None:
     class NoBackgroundFolder:
         root = scene.root
