@@ -81,10 +81,10 @@ def test_min_area_and_components() -> None:
 
 
 def _crowded_footage(T: int = 10, seed: int = 0, textured: bool = True
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """(T, H, W, 3) frames of the background with people over the middle patch in 7 of
-    every 10 frames (random colours per pixel, or one colour per frame); the patch's
-    pixels, and the background."""
+    every 10 frames (random colours per pixel, or one colour per frame), and the
+    background."""
     bg = _background()
     rng = np.random.default_rng(seed)
     frames = np.repeat(bg[None], T, axis=0)
@@ -92,11 +92,11 @@ def _crowded_footage(T: int = 10, seed: int = 0, textured: bool = True
     for t in range(T):
         if t % 10 < 7:      # the floor is seen in only 3 frames of 10 there
             frames[t][patch] = rng.integers(0, 256, (50, 80, 3) if textured else 3)
-    return frames, bg, np.zeros((H, W), bool)
+    return frames, bg
 
 
 def test_consensus_background_needs_the_floor_only_most_often_not_mostly() -> None:
-    frames, bg, _ = _crowded_footage()
+    frames, bg = _crowded_footage()
     got = consensus_background(frames, 15.0)
     assert got.shape == (H, W, 3) and got.dtype == np.uint8
     err = np.abs(got.astype(int) - bg.astype(int)).max(axis=2)
@@ -109,7 +109,7 @@ def test_consensus_background_needs_the_floor_only_most_often_not_mostly() -> No
 
 
 def test_consensus_background_works_at_a_smaller_size_and_scales_back() -> None:
-    frames, bg, _ = _crowded_footage(textured=False)
+    frames, bg = _crowded_footage(textured=False)
     noisy = np.clip(frames.astype(int) + np.random.default_rng(1).integers(
         -3, 4, frames.shape), 0, 255).astype(np.uint8)
     got = consensus_background(noisy, 15.0, work_side=80, max_candidates=4)
@@ -123,7 +123,7 @@ def test_consensus_background_works_at_a_smaller_size_and_scales_back() -> None:
 
 
 def test_fit_with_a_stack_takes_the_consensus() -> None:
-    frames, bg, _ = _crowded_footage(textured=False)
+    frames, bg = _crowded_footage(textured=False)
     seg = BackgroundSegmenter().fit({"C1": frames})
     np.testing.assert_array_equal(seg.background("C1", H, W), bg.astype(np.float32))
 
