@@ -88,6 +88,8 @@ class SegmentationConfig:
         (:func:`dchm.segmentation.consensus_background`, our addition; a median needs the
         floor in more than half of the frames, which crowds and people who stand still
         break).
+    bg_seed_candidates: that consensus is anchored on at most this many evenly spaced
+        frames (frames; more is slower, 12 covers a 25-frame seed).
     fg_threshold: colour distance ``|I - B|`` (RGB, 0-255 units, after gain correction)
         above which a pixel is a foreground candidate.
     noise_k: the threshold also grows to this many times the frame's median colour distance
@@ -117,6 +119,7 @@ class SegmentationConfig:
     bg_mask_dilation: int = 3
     bg_max_masked: int = 15
     bg_seed_tolerance: float = 15.0
+    bg_seed_candidates: int = 12
     fg_threshold: float = 15.0
     noise_k: float = 2.5
     noise_smoothing: float = 0.1
@@ -141,6 +144,7 @@ class SegmentationConfig:
         _num(self, "bg_mask_dilation", 0, 50, integer=True)
         _num(self, "bg_max_masked", 0, 65535, integer=True)
         _num(self, "bg_seed_tolerance", 0, 442, lo_open=True)
+        _num(self, "bg_seed_candidates", 1, 1000, integer=True)
         if not isinstance(self.bg_adapt, bool):
             raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "
                               f"{self.bg_adapt!r}")

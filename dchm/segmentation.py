@@ -137,7 +137,8 @@ class BackgroundSegmenter:
         for name, bg in backgrounds.items():
             arr = np.asarray(bg)
             if arr.ndim == 4:
-                arr = consensus_background(arr, self.config.bg_seed_tolerance)
+                arr = consensus_background(arr, self.config.bg_seed_tolerance,
+                                           max_candidates=self.config.bg_seed_candidates)
             arr = _check_rgb(arr, f"background {name!r}")
             self.set_background(name, arr)
             self._history[name] = deque([arr] * self.config.bg_history,

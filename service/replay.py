@@ -332,6 +332,7 @@ def footage_backgrounds(ds: Dataset, frames: list[int], max_frames: int = 25,
     for name in ds.calibration.names:
         stack = np.stack([read_image(ds.image_path(name, f)) for f in pick])
         out[name] = consensus_background(stack, cfg.segmentation.bg_seed_tolerance,
+                                         max_candidates=cfg.segmentation.bg_seed_candidates,
                                          work_side=cfg.fusion.max_side)
     return out
 

@@ -122,6 +122,13 @@ def test_consensus_background_works_at_a_smaller_size_and_scales_back() -> None:
     np.testing.assert_array_equal(two, np.median(frames[:2], axis=0).astype(np.uint8))
 
 
+def test_seed_settings_are_checked() -> None:
+    with pytest.raises(ConfigError, match="bg_seed_candidates"):
+        SegmentationConfig(bg_seed_candidates=0)
+    with pytest.raises(ConfigError, match="bg_seed_tolerance"):
+        SegmentationConfig(bg_seed_tolerance=0.0)
+
+
 def test_fit_with_a_stack_takes_the_consensus() -> None:
     frames, bg = _crowded_footage(textured=False)
     seg = BackgroundSegmenter().fit({"C1": frames})
