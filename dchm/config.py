@@ -237,23 +237,36 @@ class FusionConfig:
         image, in front) show background at its pixel; 0 is the paper's rule.
     confirm_weight: each other view that sees the point on its foreground excuses this many
         rejections (static occluders hide people from some views; 0 = the paper's rule).
+        0.75 (was 0.5) together with ``occlusion_ratio``: once occluders no longer confirm
+        ghosts, a real confirmation may excuse more (MultiviewX sample 64.2 -> 66.0).
     min_height, max_height: world z range of kept points, metres (points below the ground or
-        above a person are depth errors).
+        above a person are depth errors). min_height 0.1 (was -0.2): a shadow or a floor
+        patch lifted onto the floor lands at one ground spot in every view, a ghost that
+        the filter cannot reject; a person keeps the rest of the body.
     max_depth: farthest kept point from its camera, metres (camera z).
+    occlusion_ratio: another view's foreground whose depth is below this fraction of the
+        point's depth in that view is an occluder in front of it and neither confirms nor
+        rejects the point (0 = off: any foreground confirms, the paper's rule). On Terrace a
+        person next to one camera covers a third of its image and confirmed every ghost
+        behind them. With min_height 0.1 (scratch runs, shipped ONNX): MultiviewX 61.4 ->
+        62.8 (precision 91.8 -> 99.3), synthetic 85.3 -> 85.5; on terrace-dev (every other
+        frame) it is neutral with the noisy thresholds below.
     """
 
     max_side: int = 640
     stride: int = 2
     filter_dilation: int = 0
     max_rejections: int = 0
-    confirm_weight: float = 0.5
+    confirm_weight: float = 0.75
     min_confirmations: int = 0
-    min_height: float = -0.2
+    min_height: float = 0.1
     max_height: float = 2.3
     max_depth: float = 100.0
+    occlusion_ratio: float = 0.7
 
     def __post_init__(self) -> None:
         _num(self, "max_side", 32, 8192, integer=True)
+        _num(self, "occlusion_ratio", 0, 1)
         _num(self, "stride", 1, 64, integer=True)
         _num(self, "filter_dilation", 0, 100, integer=True)
         _num(self, "max_rejections", 0, integer=True)
@@ -309,6 +322,13 @@ class ClusteringConfig:
         spot), or ``"none"`` (raw point count, the paper's).
     min_confidence: detections below this confidence are dropped (unitless for normalised
         confidences, points for ``"none"``).
+    multiview_confidence: the confidence a detection needs when at least two views gave it
+        ``min_samples`` points of their own (our addition): points that several views put at
+        one spot are rarely a ghost, even when occlusion leaves each view few of them.
+        Detections with the points of one view only need ``min_confidence``; a value
+        at or above ``min_confidence`` changes nothing. On terrace-dev (every third frame,
+        shipped ONNX) 38 of 44 clusters below confidence 0.3 with points of two views or
+        more lay within 0.5 m of a person, against 55 of 159 with one view's points.
     ground_margin: detections may lie this far outside the ground area, metres.
     position: ``"bearings"`` (where the views' bearing lines cross,
         :func:`dchm.localisation.bearing_positions`; our addition: a view knows a person's
@@ -334,6 +354,7 @@ class ClusteringConfig:
     person_height: float = 1.7
     normalise: Literal["best_view", "views", "none"] = "best_view"
     min_confidence: float = 0.1
+    multiview_confidence: float = 0.05
     ground_margin: float = 0.0
     position: Literal["median", "bearings"] = "bearings"
     bearing_lateral: float = 0.3
@@ -359,6 +380,7 @@ class ClusteringConfig:
         _num(self, "person_height", 0, lo_open=True)
         _choice(self, "normalise", ("best_view", "views", "none"))
         _num(self, "min_confidence", 0)
+        _num(self, "multiview_confidence", 0)
         _num(self, "ground_margin")
 
 
@@ -430,8 +452,11 @@ class NoisyFootageConfig:
     noise_level: the noise floor above which ``auto`` is strict (RGB units).
     min_confirmations, confirm_weight, filter_dilation: the fusion filter then used
         (:class:`FusionConfig` fields of the same names).
-    min_confidence, nms_radius: the clustering thresholds then used
-        (:class:`ClusteringConfig` fields of the same names). nms_radius was 0.7 against
+    min_confidence, multiview_confidence, nms_radius: the clustering thresholds then used
+        (:class:`ClusteringConfig` fields of the same names). 0.25 / 0.1 (was 0.2 for
+        both): terrace-dev, every other frame, shipped ONNX, MODA 73.6 -> 75.8 on their own
+        (0.2 / 0.05: 74.6, 0.3 / 0.05: 75.4, 0.3 / 0.1: 75.4), 75.2 with the fusion's
+        occlusion_ratio and min_height. nms_radius was 0.7 against
         duplicates from views that disagree on the distance; bearing positions bring those
         together, and 0.45 merges fewer neighbours (terrace-dev, every other frame,
         cardboard: MODA 72.6 against 70.6).
@@ -447,7 +472,8 @@ class NoisyFootageConfig:
     min_confirmations: int = 1
     confirm_weight: float = 0.0
     filter_dilation: int = 3
-    min_confidence: float = 0.2
+    min_confidence: float = 0.25
+    multiview_confidence: float = 0.1
     nms_radius: float = 0.45
     drop_cut_bottom: bool = False
 
@@ -461,6 +487,7 @@ class NoisyFootageConfig:
         _num(self, "confirm_weight", 0, 10)
         _num(self, "filter_dilation", 0, 100, integer=True)
         _num(self, "min_confidence", 0)
+        _num(self, "multiview_confidence", 0)
         _num(self, "nms_radius", 0)
 
 

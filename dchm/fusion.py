@@ -106,13 +106,20 @@ def height_filter(g: Gaussians, min_height: float, max_height: float) -> np.ndar
 
 
 def foreground_votes(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence[np.ndarray],
-                     *, dilation: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                     *, dilation: int = 0, depths: Sequence[np.ndarray] | None = None,
+                     occlusion_ratio: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Per Gaussian, how many other views reject and confirm it (DESIGN.md step 5).
 
     Each Gaussian is projected into every view other than its source. A view *rejects* it
     when the point lies in front of that camera, inside its image, and on a background pixel
     of that view's foreground (dilated by ``dilation`` px), and *confirms* it when that pixel
     is foreground. Views that do not see the point (outside the image, behind) do neither.
+
+    With ``depths`` (per view (H, W) z-depth, metres, 0 = unknown) and ``occlusion_ratio``
+    > 0, a foreground pixel whose depth is below ``occlusion_ratio`` times the point's
+    z-depth in that view is an occluder in front of the point, not the point's person: that
+    view neither confirms nor rejects it (a person close to one camera covers much of its
+    image and would otherwise confirm every ghost behind them).
 
     cams: the cameras, index = view index of ``g.view``; foregrounds: per view (H, W) bool
     or labels (> 0 = foreground), at that camera's size.
@@ -139,9 +146,14 @@ def foreground_votes(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence
         seen = (z > 0) & np.isfinite(u) & np.isfinite(v)
         seen &= (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
         si = idx[seen]
-        bg = m[v[seen].astype(np.int64), u[seen].astype(np.int64)] == 0
+        vi, ui = v[seen].astype(np.int64), u[seen].astype(np.int64)
+        bg = m[vi, ui] == 0
         rejections[si[bg]] += 1
-        confirmations[si[~bg]] += 1
+        fg = ~bg
+        if depths is not None and occlusion_ratio > 0:
+            d = np.asarray(depths[j])[vi, ui]
+            fg &= ~((d > 0) & (d < occlusion_ratio * z[seen]))
+        confirmations[si[fg]] += 1
     return rejections, confirmations
 
 
@@ -170,7 +182,9 @@ def ground_coverage(g: Gaussians, cams: Sequence[Camera]) -> np.ndarray:
 def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence[np.ndarray],
                       *, dilation: int = 0, max_rejections: int = 0,
                       confirm_weight: float = 0.0, min_confirmations: int = 0,
-                      unseen_ok: np.ndarray | None = None) -> np.ndarray:
+                      unseen_ok: np.ndarray | None = None,
+                      depths: Sequence[np.ndarray] | None = None,
+                      occlusion_ratio: float = 0.0) -> np.ndarray:
     """Cross-view foreground filter (DESIGN.md step 5).
 
     Views reject or confirm each Gaussian as :func:`foreground_votes` counts them. A point
@@ -192,6 +206,8 @@ def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequenc
         least this many of them (or in all that see it, when fewer do): ghosts from false
         foreground in one view find no support (0 = off). A point no other view sees is kept,
         unless ``unseen_ok`` ((N,) bool) says otherwise for it.
+    depths, occlusion_ratio: views whose foreground there lies well in front of the point
+        neither confirm nor reject it (:func:`foreground_votes`).
 
     Returns
     -------
@@ -199,7 +215,9 @@ def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequenc
     """
     if len(g) == 0:
         return np.zeros(0, bool)
-    rejections, confirmations = foreground_votes(g, cams, foregrounds, dilation=dilation)
+    rejections, confirmations = foreground_votes(g, cams, foregrounds, dilation=dilation,
+                                                 depths=depths,
+                                                 occlusion_ratio=occlusion_ratio)
     keep = rejections <= max_rejections + confirm_weight * confirmations
     if min_confirmations > 0:
         seen = rejections + confirmations

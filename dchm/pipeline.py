@@ -334,7 +334,8 @@ class Detector:
                                  confirm_weight=fc.confirm_weight,
                                  min_confirmations=fc.min_confirmations,
                                  unseen_ok=(ground_coverage(g, self.cameras) == 0
-                                            if fc.min_confirmations > 0 else None))
+                                            if fc.min_confirmations > 0 else None),
+                                 depths=depth, occlusion_ratio=fc.occlusion_ratio)
         g = g.subset(keep)
         tm["filter"] = _ms(t)
 
@@ -395,6 +396,7 @@ class Detector:
                                     confirm_weight=nc.confirm_weight,
                                     filter_dilation=nc.filter_dilation),
                 dataclasses.replace(cc, min_confidence=nc.min_confidence,
+                                    multiview_confidence=nc.multiview_confidence,
                                     nms_radius=nc.nms_radius))
 
     def _cluster(self, g: Gaussians, ids: np.ndarray, labels: list[np.ndarray],
@@ -406,7 +408,11 @@ class Detector:
             return []
         conf = cluster_confidence(clusters, g.view, self.cameras, self.config.fusion.stride, cc)
         centres = np.stack([c.centre for c in clusters])
-        ok = conf >= cc.min_confidence
+        V = len(self.cameras)
+        counts = np.stack([np.bincount(g.view[c.members], minlength=V) for c in clusters])
+        multiview = (counts >= cc.min_samples).sum(axis=1) >= 2
+        ok = conf >= np.where(multiview, min(cc.multiview_confidence, cc.min_confidence),
+                              cc.min_confidence)
         ok &= crop_to_area(centres, self.calibration.ground, cc.ground_margin)
         pc = self.config.plausibility
         if pc.view_support and ok.any():
@@ -416,10 +422,7 @@ class Detector:
                                            min_hits=pc.support_min_hits)
             if pc.support == "points":
                 # views that gave the cluster points of their own, not just foreground
-                V = len(self.cameras)
-                confirmed = np.array([int((np.bincount(g.view[clusters[i].members],
-                                                       minlength=V) >= cc.min_samples).sum())
-                                      for i in idx])
+                confirmed = (counts[idx] >= cc.min_samples).sum(axis=1)
             ok[idx] = confirmed >= np.minimum(pc.min_views, seen)
         idx = np.nonzero(ok)[0]
         if cc.position == "bearings" and idx.size:
@@ -434,9 +437,7 @@ class Detector:
         names = self.names
         dets = []
         for i in keep:
-            c = clusters[i]
-            counts = np.bincount(g.view[c.members], minlength=len(names))
-            views = [names[v] for v in np.nonzero(counts >= cc.min_samples)[0]]
+            views = [names[v] for v in np.nonzero(counts[i] >= cc.min_samples)[0]]
             dets.append(Detection(float(centres[i, 0]), float(centres[i, 1]), float(conf[i]),
                                   views))
         return dets

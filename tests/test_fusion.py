@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from dchm.calibration import Camera
-from dchm.fusion import Gaussians, backproject_foreground, foreground_filter, height_filter
+from dchm.fusion import (
+    Gaussians,
+    backproject_foreground,
+    foreground_filter,
+    foreground_votes,
+    height_filter,
+)
 from dchm.geometry import pixel_grid, pixel_rays, project
 
 W, H = 96, 64
@@ -97,6 +103,37 @@ def test_foreground_filter_ignores_views_that_do_not_see_the_point() -> None:
     # point 0 projects inside C1 onto background -> rejected; point 1 is behind C1 -> kept
     assert keep.tolist() == [False, True]
     assert foreground_filter(g, cams, empty, max_rejections=1).tolist() == [True, True]
+
+
+def test_occluder_in_front_neither_confirms_nor_rejects() -> None:
+    cams = two_cameras()
+    # a point of C1 at the person's place, 6.3 m from C2; in C2's image a person 1.5 m from
+    # C2 covers that pixel: without depths it confirms, with depths it is an occluder
+    pt = np.array([[2.0, 3.0, 1.0]])
+    g = Gaussians(pt, np.zeros((1, 3), np.float32), np.full(1, 0.01, np.float32),
+                  np.array([0], np.int32), np.array([1], np.int32))
+    near_lo, near_hi = (-2.8, 2.8, 0.0), (-2.4, 3.2, 2.4)   # 1.2 m in front of C2
+    lab2, dep2 = render_box(cams[1], near_lo, near_hi)
+    uv, z = project(pt, cams[1])
+    u, v = np.rint(uv[0]).astype(int)
+    assert lab2[v, u] == 1 and 0 < dep2[v, u] < 0.5 * z[0]
+    fgs = [np.zeros((H, W), np.int32), lab2]
+    depths = [np.zeros((H, W), np.float32), dep2]
+    assert [int(a[0]) for a in foreground_votes(g, cams, fgs)] == [0, 1]
+    assert [int(a[0]) for a in foreground_votes(g, cams, fgs, depths=depths,
+                                                occlusion_ratio=0.7)] == [0, 0]
+    # a foreground at the point's own depth still confirms it
+    lab_p, dep_p = render_box(cams[1], *BOX)
+    assert [int(a[0]) for a in foreground_votes(g, cams, [fgs[0], lab_p],
+                                                depths=[depths[0], dep_p],
+                                                occlusion_ratio=0.7)] == [0, 1]
+    # strict fusion (C2 covers the point's ground spot): the occluder's confirmation no
+    # longer keeps the ghost
+    covered = np.array([False])
+    assert foreground_filter(g, cams, fgs, min_confirmations=1,
+                             unseen_ok=covered).tolist() == [True]
+    assert foreground_filter(g, cams, fgs, min_confirmations=1, unseen_ok=covered,
+                             depths=depths, occlusion_ratio=0.7).tolist() == [False]
 
 
 def test_height_filter() -> None:

@@ -146,6 +146,7 @@ def test_noisy_footage_switches_the_stricter_filters_by_the_noise_floor(look_at_
     assert (fc.min_confirmations, fc.confirm_weight, fc.filter_dilation) == (
         cfg.noisy.min_confirmations, cfg.noisy.confirm_weight, cfg.noisy.filter_dilation)
     assert cc.min_confidence == cfg.noisy.min_confidence
+    assert cc.multiview_confidence == cfg.noisy.multiview_confidence
     forced = Detector(calib, cfg.replace(noisy={"mode": "off"}),
                       segmenter=noisy.segmenter)
     assert not forced.noisy
@@ -179,3 +180,42 @@ def test_blobs_cut_by_the_bottom_edge_give_no_points_on_noisy_footage() -> None:
     out = _without_cut_bottom(lab)
     assert not (out == 1).any() and ((out == 2) == (lab == 2)).all()
     assert _without_cut_bottom(np.zeros((4, 4), np.int32)).sum() == 0
+
+
+def test_points_of_two_views_pass_at_the_lower_multiview_confidence(look_at_camera) -> None:
+    """A cluster two views put points into passes at ``multiview_confidence``; one that a
+    single view's points make needs ``min_confidence``."""
+    from dchm.calibration import Calibration
+    from dchm.config import ClusteringConfig, DetectorConfig
+    from dchm.fusion import Gaussians
+    from dchm.pipeline import Detector
+
+    a = look_at_camera("A", (5.0, -4.0, 3.0), (5.0, 5.0, 0.0), width=320, height=240)
+    b = look_at_camera("B", (-4.0, 5.0, 3.0), (5.0, 5.0, 0.0), width=320, height=240)
+    det = Detector(Calibration((a, b), GROUND), DetectorConfig.from_dict(
+        {"depth": {"kind": "cardboard"}, "clustering": {"position": "median"}}))
+    grid = np.stack(np.meshgrid(np.arange(6), np.arange(5)), -1).reshape(-1, 2) * 0.02
+    two = np.concatenate([grid + (5.0, 5.0)] * 2)          # 30 points from A, 30 from B
+    one = np.concatenate([grid + (3.0, 7.0)] * 2)          # 60 points, all from A
+    xy = np.concatenate([two, one])
+    n = len(xy)
+    g = Gaussians(np.concatenate([xy, np.full((n, 1), 1.0)], axis=1),
+                  np.zeros((n, 3), np.float32), np.full(n, 0.01, np.float32),
+                  np.array([0] * 30 + [1] * 30 + [0] * 60, np.int32), np.ones(n, np.int32))
+    ids = np.array([1] * 60 + [2] * 60)
+    labels = [np.zeros((240, 320), np.int32)] * 2
+
+    def found(cc: ClusteringConfig) -> list[tuple[float, float]]:
+        return sorted((round(d.x), round(d.y)) for d in det._cluster(g, ids, labels, cc))
+
+    loose = ClusteringConfig(position="median", min_confidence=0.0)
+    assert found(loose) == [(3, 7), (5, 5)]           # both are clusters at all
+    strict = ClusteringConfig(position="median", min_confidence=10.0,
+                              multiview_confidence=10.0)
+    assert found(strict) == []
+    multiview = ClusteringConfig(position="median", min_confidence=10.0,
+                                 multiview_confidence=0.0)
+    assert found(multiview) == [(5, 5)]
+    # a multiview threshold above min_confidence changes nothing
+    above = ClusteringConfig(position="median", min_confidence=0.0, multiview_confidence=10.0)
+    assert found(above) == found(loose)
