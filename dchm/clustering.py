@@ -18,6 +18,7 @@ __all__ = [
     "Cluster",
     "dbscan_ground",
     "cluster_by_id",
+    "cluster_view_counts",
     "expected_points",
     "cluster_confidence",
     "ground_nms",
@@ -123,21 +124,35 @@ def expected_points(xy: np.ndarray, cams: Sequence[Camera], stride: int,
     return out
 
 
+def cluster_view_counts(clusters: Sequence[Cluster], point_views: np.ndarray,
+                        n_views: int) -> np.ndarray:
+    """(K, n_views) int64: how many of each cluster's points come from each view.
+
+    point_views: (N,) source view of every point."""
+    if not clusters:
+        return np.zeros((0, n_views), np.int64)
+    return np.stack([np.bincount(point_views[c.members], minlength=n_views)[:n_views]
+                     for c in clusters])
+
+
 def cluster_confidence(clusters: Sequence[Cluster], point_views: np.ndarray,
                        cams: Sequence[Camera], stride: int,
-                       config: ClusteringConfig | None = None) -> np.ndarray:
+                       config: ClusteringConfig | None = None,
+                       counts: np.ndarray | None = None) -> np.ndarray:
     """Confidence per cluster, normalised for the pixels a person covers at that distance.
 
     ``"best_view"``: max over views of (cluster points from that view / expected points);
     ``"views"``: all points / the sum of expected points over the views that see the spot;
     ``"none"``: the raw point count. point_views: (N,) source view of every point.
+    counts: the clusters' :func:`cluster_view_counts`, when already computed.
     Returns (K,) float64 and writes it into each cluster's ``confidence``.
     """
     cfg = config or ClusteringConfig()
     if not clusters:
         return np.zeros(0)
     V = len(cams)
-    counts = np.stack([np.bincount(point_views[c.members], minlength=V)[:V] for c in clusters])
+    if counts is None:
+        counts = cluster_view_counts(clusters, point_views, V)
     if cfg.normalise == "none":
         conf = counts.sum(axis=1).astype(np.float64)
     else:

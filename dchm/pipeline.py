@@ -33,6 +33,7 @@ from .calibration import Calibration, Camera
 from .clustering import (
     cluster_by_id,
     cluster_confidence,
+    cluster_view_counts,
     crop_to_area,
     ground_nms,
 )
@@ -406,10 +407,10 @@ class Detector:
         clusters = cluster_by_id(xy, ids, cc)
         if not clusters:
             return []
-        conf = cluster_confidence(clusters, g.view, self.cameras, self.config.fusion.stride, cc)
+        counts = cluster_view_counts(clusters, g.view, len(self.cameras))
+        conf = cluster_confidence(clusters, g.view, self.cameras, self.config.fusion.stride, cc,
+                                  counts=counts)
         centres = np.stack([c.centre for c in clusters])
-        V = len(self.cameras)
-        counts = np.stack([np.bincount(g.view[c.members], minlength=V) for c in clusters])
         multiview = (counts >= cc.min_samples).sum(axis=1) >= 2
         ok = conf >= np.where(multiview, min(cc.multiview_confidence, cc.min_confidence),
                               cc.min_confidence)
