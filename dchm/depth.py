@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -44,6 +44,7 @@ __all__ = [
     "view_cardboard",
     "board_height",
     "BOARD_HEIGHT_SCALE",
+    "cardboard_boards",
     "cardboard_depth",
     "make_depth",
 ]
@@ -95,6 +96,17 @@ def cardboard_depth(labels: np.ndarray, ground_depth: np.ndarray, window: int = 
                     ) -> np.ndarray:
     """The geometric baseline: every blob stands upright where it meets the ground.
 
+    One board at ``offset``: :func:`cardboard_boards` with ``offsets=(offset,)``.
+    """
+    return cardboard_boards(labels, ground_depth, window, cam=cam, half_width=half_width,
+                            offsets=(offset,))[0]
+
+
+def cardboard_boards(labels: np.ndarray, ground_depth: np.ndarray, window: int = 3, *,
+                     cam: Camera | None = None, half_width: float = 0.2,
+                     offsets: Sequence[float] = (0.0,)) -> list[np.ndarray]:
+    """Cardboard depth of one view at several board offsets, the blobs' feet found once.
+
     For each label and column, the foot row is the lowest pixel of that label within
     +- ``window`` columns; with ``cam`` the window grows to a person's half width at that
     column's foot depth, ``ceil(f * half_width / depth)`` columns, so that the gap between
@@ -109,14 +121,15 @@ def cardboard_depth(labels: np.ndarray, ground_depth: np.ndarray, window: int = 
     further away (the body axis lies behind the visible foot).
 
     labels: (H, W) int labels, 0 = background. ground_depth: (H, W) float metres, 0 = none.
-    cam: the camera at (H, W). Returns (H, W) float32 metres, non-zero only on labelled
-    pixels with a known foot.
+    cam: the camera at (H, W). offsets: metres, one board per entry. Returns a list of
+    (H, W) float32 metres, one per offset, non-zero only on labelled pixels with a known
+    foot.
     """
     H, W = labels.shape
-    out = np.zeros((H, W), np.float32)
+    outs = [np.zeros((H, W), np.float32) for _ in offsets]
     fg = labels > 0
     if not fg.any():
-        return out
+        return outs
     rows, cols = np.nonzero(fg)
     uniq, inv = np.unique(labels[rows, cols], return_inverse=True)
     nl = uniq.size
@@ -154,8 +167,9 @@ def cardboard_depth(labels: np.ndarray, ground_depth: np.ndarray, window: int = 
     depth_lc = np.where(has, np.take_along_axis(gd, near, axis=1), 0.0)   # (nl, W)
     known = depth_lc[inv, cols] > 0
     if cam is None:
-        out[rows, cols] = np.where(known, depth_lc[inv, cols] + offset, 0.0)
-        return out
+        for out, offset in zip(outs, offsets, strict=True):
+            out[rows, cols] = np.where(known, depth_lc[inv, cols] + offset, 0.0)
+        return outs
     # vertical board: foot point F of the (label, source column); plane normal n = the
     # horizontal direction camera -> F; pixel depth s = (|F - o|_xy + offset) / (n . ray)
     src = np.take_along_axis(np.where(has, near, 0), np.zeros((nl, 1), np.int64) + colidx, 1)
@@ -174,10 +188,12 @@ def cardboard_depth(labels: np.ndarray, ground_depth: np.ndarray, window: int = 
     _, pdirs = pixel_rays(np.stack([cols[ok], rows[ok]], axis=1).astype(np.float64), cam)
     kk = k[ok]
     denom = np.einsum("ij,ij->i", n[kk], pdirs)
-    s = (hdist[kk] + offset) / np.where(denom > 1e-6, denom, np.nan)
-    vals = np.where(np.isfinite(s) & (s > 0), s, 0.0)
-    out[rows[ok], cols[ok]] = vals
-    return out
+    denom = np.where(denom > 1e-6, denom, np.nan)
+    hk = hdist[kk]
+    for out, offset in zip(outs, offsets, strict=True):
+        s = (hk + offset) / denom
+        out[rows[ok], cols[ok]] = np.where(np.isfinite(s) & (s > 0), s, 0.0)
+    return outs
 
 
 class CardboardDepth:

@@ -45,6 +45,7 @@ from .depth import (
     DepthProvider,
     OnnxDepth,
     OracleDepth,
+    cardboard_boards,
     make_depth,
     resize_depth,
     view_cardboard,
@@ -216,13 +217,11 @@ class Detector:
                        boards: list[np.ndarray] | None = None) -> list[np.ndarray]:
         """Depth maps at processing resolution (metres), one per camera.
 
-        boards: optional cardboard depth per camera (:meth:`cardboards`), handed to an
-        :class:`~dchm.depth.OnnxDepth` with the same cardboard settings so that it does not
-        compute them again.
+        boards: optional cardboard depth per camera made with the depth network's own
+        cardboard settings (the second list of :meth:`board_pair`), handed to an
+        :class:`~dchm.depth.OnnxDepth` so that it does not compute them again.
         """
-        share = boards is not None and isinstance(self.depth, OnnxDepth) and all(
-            getattr(self.depth.config, f) == getattr(self.config.depth, f)
-            for f in ("cardboard_window", "cardboard_half_width", "cardboard_offset"))
+        share = boards is not None and isinstance(self.depth, OnnxDepth)
         out = []
         for j, cam in enumerate(self.cameras):
             if depths is not None:
@@ -305,8 +304,8 @@ class Detector:
 
         t = time.perf_counter()
         gate = depths is None and self.gated
-        boards = self.cardboards(labels) if gate else None
-        depth = self.estimate_depth(small, labels, depths, boards)
+        boards, net_boards = self.board_pair(labels) if gate else (None, None)
+        depth = self.estimate_depth(small, labels, depths, net_boards)
         tm["depth"] = _ms(t)
 
         t = time.perf_counter()
@@ -363,6 +362,25 @@ class Detector:
         """Cardboard depth per camera at processing resolution (``config.depth`` settings)."""
         return [view_cardboard(lab, self.ground_depth[j], cam, self.config.depth)
                 for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
+
+    def board_pair(self, labels: list[np.ndarray]
+                   ) -> tuple[list[np.ndarray], list[np.ndarray] | None]:
+        """The gate's cardboard boards (:meth:`cardboards`) and, for an
+        :class:`~dchm.depth.OnnxDepth` whose card differs from ``config.depth`` only in the
+        board offset (or not at all), the network's boards from the same feet (one
+        :func:`~dchm.depth.cardboard_boards` call per view); ``None`` for other providers,
+        which build their own."""
+        dc = self.config.depth
+        nc = self.depth.config if isinstance(self.depth, OnnxDepth) else None
+        if nc is None or (nc.cardboard_window, nc.cardboard_half_width) != (
+                dc.cardboard_window, dc.cardboard_half_width):
+            return self.cardboards(labels), None
+        pairs = [cardboard_boards(np.asarray(lab), np.asarray(self.ground_depth[j], np.float32),
+                                  dc.cardboard_window, cam=cam,
+                                  half_width=dc.cardboard_half_width,
+                                  offsets=(dc.cardboard_offset, nc.cardboard_offset))
+                 for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
+        return [p[0] for p in pairs], [p[1] for p in pairs]
 
     def gate_depth(self, labels: list[np.ndarray], depth: list[np.ndarray],
                    boards: list[np.ndarray] | None = None

@@ -18,6 +18,7 @@ from dchm.depth import (
     OnnxDepth,
     OracleDepth,
     board_height,
+    cardboard_boards,
     cardboard_depth,
     ground_median_scale,
     load_card,
@@ -105,6 +106,22 @@ def test_cardboard_with_camera_is_a_vertical_board_through_the_foot() -> None:
     off = cardboard_depth(lab, gd, window=0, cam=cam, offset=0.3)
     pts_off = cam.backproject(np.stack([c, r], 1).astype(float), off[r, c])
     np.testing.assert_allclose(pts_off[:, 1], pts[:, 1] + 0.3, atol=0.005)  # n ~ +y
+
+
+def test_cardboard_boards_at_several_offsets_match_one_board_each() -> None:
+    cam = _camera()
+    gd = ground_depth_map(cam, GroundArea((-20, 20), (-5, 40)))
+    lab, _ = _flat_person(cam, 1.7)
+    lab = lab.astype(np.int32)
+    lab[:, W // 2:] *= 2  # two labels, so that the feet are found per label
+    for kw in ({"cam": cam, "half_width": 0.2}, {}):
+        boards = cardboard_boards(lab, gd, 3, offsets=(0.0, 0.15, 0.4), **kw)
+        assert len(boards) == 3
+        for off, b in zip((0.0, 0.15, 0.4), boards, strict=True):
+            np.testing.assert_array_equal(b, cardboard_depth(lab, gd, 3, offset=off, **kw))
+        assert (boards[2][lab > 0] > boards[0][lab > 0]).all()
+    empty = cardboard_boards(np.zeros((H, W), np.int32), gd, offsets=(0.0, 0.1))
+    assert len(empty) == 2 and all(not e.any() for e in empty)
 
 
 def test_board_height_is_the_height_of_the_pixel_on_its_board() -> None:
