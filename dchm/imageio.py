@@ -21,6 +21,7 @@ __all__ = [
     "decode_image",
     "decode_label_png",
     "encode_image",
+    "shrink_image",
     "read_image",
     "write_image",
     "read_label",
@@ -152,7 +153,7 @@ def decode_image(data: bytes, name: str = "image", *, size: tuple[int, int] | No
                 f"calibrated for {size[0]}x{size[1]}")
         want = (size[1] // factor, size[0] // factor)
         if rgb.shape[:2] != want:
-            rgb = cv2.resize(rgb, (want[1], want[0]), interpolation=cv2.INTER_AREA)
+            rgb = shrink_image(rgb, want[1], want[0])
     return rgb
 
 
@@ -182,6 +183,30 @@ def decode_label_png(data: bytes, name: str, *, size: tuple[int, int] | None = N
     if img is None or img.ndim != 2:
         raise ImageDecodeError(f"{name}: cannot decode PNG ({len(data)} bytes)")
     return img.astype(np.uint16, copy=False)
+
+
+def shrink_image(img: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resize an image to (width, height) pixels the same way from any larger size.
+
+    Halves (``INTER_AREA``: exact 2 x 2 means) while the half still covers the target, then
+    ``INTER_AREA`` the rest of the way. A JPEG decoded at 1/2 by the decoder
+    (``IMREAD_REDUCED_COLOR_2``, the service's reduced decode) and the same file decoded in
+    full then reach nearly the same pixels (about 0.3 RGB units apart), where one
+    ``INTER_AREA`` from each size differs by 1.3 on average and 12 at the 99th
+    percentile: enough to show as foreground against a background made the other way.
+    Upscaling, and sizes already equal, are one plain ``INTER_AREA`` / no-op.
+
+    img: (H, W) or (H, W, C) array (uint8 or float32). Returns (height, width[, C]).
+    """
+    a = np.asarray(img)
+    w, h = int(width), int(height)
+    if a.shape[:2] == (h, w):
+        return a
+    while a.shape[1] >= 2 * w and a.shape[0] >= 2 * h:
+        a = cv2.resize(a, (a.shape[1] // 2, a.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    if a.shape[:2] != (h, w):
+        a = cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA)
+    return a
 
 
 def encode_image(rgb: np.ndarray, ext: str = ".jpg", quality: int = 90) -> bytes:

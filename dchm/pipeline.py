@@ -26,7 +26,6 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from .calibration import Calibration, Camera
@@ -59,6 +58,7 @@ from .fusion import (
     height_filter,
 )
 from .geometry import ground_depth_map
+from .imageio import shrink_image
 from .localisation import bearing_positions
 from .matching import match_labels
 from .plausibility import plausible_blobs, view_support
@@ -265,7 +265,7 @@ class Detector:
         for cam in self.cameras:
             img = np.asarray(images[cam.name])
             if img.shape[:2] != (cam.height, cam.width):
-                img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+                img = shrink_image(img, cam.width, cam.height)
             small[cam.name] = img
         tm["resize"] = _ms(t)
 

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from .config import FusionConfig, SegmentationConfig
+from .imageio import shrink_image
 
 __all__ = [
     "SegmentationError",
@@ -167,7 +168,7 @@ class BackgroundSegmenter:
         if key not in self._bg_sized:
             bg = self._bg[name]
             if bg.shape[:2] != (height, width):
-                bg = cv2.resize(bg, (width, height), interpolation=cv2.INTER_AREA)
+                bg = shrink_image(bg, width, height)
             self._bg_sized[key] = _bg_stats(bg)
         return self._bg_sized[key]
 
@@ -218,10 +219,8 @@ class BackgroundSegmenter:
             # a resized stream: the window moves to the size of the frames it now sees
             h, w = frame.shape[:2]
             for i in range(len(hist)):
-                hist[i] = cv2.resize(hist[i], (w, h), interpolation=cv2.INTER_AREA)
-            self.set_background(camera_name,
-                                cv2.resize(self._bg[camera_name], (w, h),
-                                           interpolation=cv2.INTER_AREA))
+                hist[i] = shrink_image(hist[i], w, h)
+            self.set_background(camera_name, shrink_image(self._bg[camera_name], w, h))
             self._masked_run.pop(camera_name, None)
         if foreground is not None and camera_name in self._bg:
             fg = np.asarray(foreground)
@@ -242,8 +241,7 @@ class BackgroundSegmenter:
             if fg.any():
                 B = self._bg[camera_name]
                 if B.shape != frame.shape:
-                    B = cv2.resize(B, (frame.shape[1], frame.shape[0]),
-                                   interpolation=cv2.INTER_AREA)
+                    B = shrink_image(B, frame.shape[1], frame.shape[0])
                 sample = frame.copy()
                 sample[fg] = np.clip(B[fg], 0, 255).astype(np.uint8)
         hist.append(sample)
@@ -366,7 +364,7 @@ def consensus_background(stack: np.ndarray | Sequence[np.ndarray], tolerance: fl
         return np.median(S, axis=0).astype(np.uint8)
     s = min(1.0, work_side / max(H, W))
     w, h = max(1, int(round(W * s))), max(1, int(round(H * s)))
-    small = (np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in S])
+    small = (np.stack([shrink_image(f, w, h) for f in S])
              if (w, h) != (W, H) else S).astype(np.float32)
     t2 = float(tolerance) ** 2
     best = np.zeros((h, w), np.int64)

@@ -15,7 +15,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from dchm.datasets import Dataset
-from dchm.imageio import encode_image
+from dchm.imageio import decode_image, encode_image, shrink_image
 from dchm.simulation import SceneConfig, write_scene
 from service.core.config import Settings, find_shipped_model
 from service.main import create_app
@@ -473,6 +473,27 @@ def test_reduced_decode_gives_the_full_size_answer(client: TestClient,
                      run_detector(det, fs.images, fs.masks, fs.depths).detections])
     assert got.shape == want.shape and len(got) >= 1
     assert np.allclose(got, want, atol=1e-6)
+
+
+def test_a_reduced_decode_and_a_full_one_reach_the_same_processing_pixels() -> None:
+    # a 1920 x 1080 view processed at 640 x 360: the service decodes its JPEG at 1/2, a
+    # background registered as a full-size array is shrunk from 1920; both must meet
+    rng = np.random.default_rng(4)
+    base = cv2.resize(rng.integers(0, 256, (68, 120, 3), dtype=np.uint8), (1920, 1080),
+                      interpolation=cv2.INTER_CUBIC)
+    data = encode_image(base, ".jpg", quality=92)
+    full = decode_image(data, "v", size=(1920, 1080))
+    half = decode_image(data, "v", size=(1920, 1080), factor=2)
+    assert half.shape == (540, 960, 3)
+    a = shrink_image(full, 640, 360).astype(np.float32)
+    b = shrink_image(half, 640, 360).astype(np.float32)
+    d = np.abs(a - b)
+    assert d.mean() < 0.8 and np.percentile(d, 99) <= 3
+    # one INTER_AREA step from each size is what differed before: about twice as far here
+    # (6 x on a MultiviewX view)
+    direct = cv2.resize(full, (640, 360), interpolation=cv2.INTER_AREA).astype(np.float32)
+    assert np.abs(direct - b).mean() > 1.6 * d.mean()
+    assert shrink_image(half, 960, 540) is half  # already there: no copy, no change
 
 
 # -- an ONNX depth model loaded once at start-up --------------------------------------------

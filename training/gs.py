@@ -36,6 +36,7 @@ import torch
 
 from dchm.calibration import Calibration, Camera
 from dchm.geometry import ShapeError
+from dchm.imageio import shrink_image
 
 from .config import GSConfig
 from .rasterizer import camera_tensors, rasterize
@@ -147,7 +148,7 @@ def prepare_views(
             raise ShapeError(f"init_depth[{n!r}]: expected shape {(cam.height, cam.width)}, "
                              f"got {np.shape(d)}")
         if (w, h) != (cam.width, cam.height):
-            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+            img = shrink_image(img, w, h)
             m = cv2.resize(m.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
             if d is not None:
                 d = cv2.resize(np.asarray(d, np.float32), (w, h),
