@@ -13,6 +13,7 @@ from sklearn.cluster import DBSCAN
 from .calibration import Camera, GroundArea
 from .config import ClusteringConfig
 from .geometry import project
+from .rows import unique_int_rows
 
 __all__ = [
     "Cluster",
@@ -59,8 +60,7 @@ def dbscan_ground(xy: np.ndarray, eps: float, min_samples: int, cell: float | No
     cell = cell or eps / 4.0
     g = np.zeros(xy.shape[0], np.int64) if groups is None else np.asarray(groups, np.int64)
     q = np.concatenate([g[:, None], np.floor(xy / cell).astype(np.int64)], axis=1)
-    keys, inv, counts = np.unique(q, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
+    keys, inv, counts = unique_int_rows(q, return_inverse=True, return_counts=True)
     # groups far apart in a third coordinate: never within eps of each other
     sep = 10.0 * eps + 1.0
     gid = np.unique(keys[:, 0], return_inverse=True)[1].reshape(-1)

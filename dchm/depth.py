@@ -131,8 +131,15 @@ def cardboard_boards(labels: np.ndarray, ground_depth: np.ndarray, window: int =
     if not fg.any():
         return outs
     rows, cols = np.nonzero(fg)
-    uniq, inv = np.unique(labels[rows, cols], return_inverse=True)
-    nl = uniq.size
+    vals = labels[rows, cols].astype(np.int64, copy=False)
+    top = int(vals.max())
+    if top <= 1 << 20:  # label -> index by a lookup table (np.unique sorts every pixel)
+        lut = np.cumsum(np.bincount(vals, minlength=top + 1) > 0) - 1
+        inv = lut[vals]
+        nl = int(lut[-1]) + 1
+    else:
+        inv = np.unique(vals, return_inverse=True)[1].reshape(-1)
+        nl = int(inv.max()) + 1
     bottom = np.full((nl, W), -1, np.int64)
     np.maximum.at(bottom, (inv, cols), rows)
     present = bottom >= 0

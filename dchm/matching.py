@@ -18,6 +18,7 @@ from .calibration import Camera
 from .config import MatchingConfig
 from .fusion import Gaussians
 from .geometry import project
+from .rows import unique_int_rows
 
 __all__ = ["Fragments", "render_visibility", "render_ids", "match_labels"]
 
@@ -151,8 +152,8 @@ def match_labels(g: Gaussians, cams: Sequence[Camera], labels: Sequence[np.ndarr
                 m_ids = mask_at[inm].astype(np.int64)
                 g_ids = ids[done[fr.gaussian[inm]]]
                 # count votes per (mask, id) pair
-                pairs, counts = np.unique(np.stack([m_ids, g_ids], axis=1), axis=0,
-                                          return_counts=True)
+                pairs, counts = unique_int_rows(np.stack([m_ids, g_ids], axis=1),
+                                                return_counts=True)
                 for m in masks:
                     sel = pairs[:, 0] == m
                     if not sel.any():
