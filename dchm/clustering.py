@@ -19,6 +19,7 @@ __all__ = [
     "Cluster",
     "dbscan_ground",
     "cluster_by_id",
+    "split_by_masks",
     "cluster_view_counts",
     "expected_points",
     "cluster_confidence",
@@ -121,6 +122,59 @@ def expected_points(xy: np.ndarray, cams: Sequence[Camera], stride: int,
         with np.errstate(divide="ignore", invalid="ignore"):
             px = (cam.K[0, 0] * person_width / z) * (cam.K[1, 1] * person_height / z)
         out[:, j] = np.where(inside, px / stride**2, 0.0)
+    return out
+
+
+def split_by_masks(clusters: Sequence[Cluster], xy: np.ndarray, views: np.ndarray,
+                   labels: np.ndarray, *, separation: float, min_points: int,
+                   tau_cluster: int) -> list[Cluster]:
+    """Split clusters in which one view sees several people apart (our addition).
+
+    Label matching gives every mask that overlaps an ID the same ID, so two people who form
+    one blob in one view, and two blobs in another, end up as one cluster: one detection
+    for two. Within a cluster, the view with the most masks whose ground centres (median
+    x, y of a mask's points, at least ``min_points`` of them) lie at least ``separation``
+    metres apart names the people; every point of the cluster goes to the nearest of those
+    centres, and each part with more than ``tau_cluster`` points becomes a cluster of the
+    same ID. Clusters no view splits are returned unchanged.
+
+    clusters: from :func:`cluster_by_id`; xy: (N, 2) ground coordinates, metres; views,
+    labels: (N,) each point's source view and mask label. separation <= 0: no split.
+    """
+    if separation <= 0:
+        return list(clusters)
+    xy = np.asarray(xy, np.float64)
+    views = np.asarray(views, np.int64)
+    labels = np.asarray(labels, np.int64)
+    out: list[Cluster] = []
+    for c in clusters:
+        mem = c.members
+        key = views[mem] * (int(labels[mem].max()) + 1) + labels[mem]
+        masks, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        best: np.ndarray | None = None
+        for v in np.unique(views[mem]):
+            idx = [i for i in np.nonzero(masks // (int(labels[mem].max()) + 1) == v)[0]
+                   if cnt[i] >= min_points]
+            if len(idx) < 2:
+                continue
+            idx.sort(key=lambda i: -cnt[i])  # the mask with most points first
+            cents: list[np.ndarray] = []
+            for i in idx:
+                ci = np.median(xy[mem[inv == i]], axis=0)
+                if all(np.hypot(*(ci - o)) >= separation for o in cents):
+                    cents.append(ci)
+            if len(cents) >= 2 and (best is None or len(cents) > len(best)):
+                best = np.stack(cents)
+        if best is None:
+            out.append(c)
+            continue
+        d = ((xy[mem][:, None, :] - best[None]) ** 2).sum(axis=2)
+        part = np.argmin(d, axis=1)
+        for k in range(len(best)):
+            sub = mem[part == k]
+            if sub.size > tau_cluster:
+                out.append(Cluster(np.median(xy[sub], axis=0), sub, c.id, c.confidence))
     return out
 
 

@@ -104,6 +104,9 @@ class SegmentationConfig:
     shadow_low, shadow_high: brightness-ratio band ``a = (I . B) / (B . B)`` of a cast shadow;
         darker than ``shadow_low`` (dark clothing) stays foreground.
     open_radius, close_radius: morphology radii, pixels at processing resolution.
+        open_radius 0 (was 1): on clean footage the opening cut the legs and the far people
+        away (MultiviewX sample 67.0 -> 73.0, synthetic 85.5 -> 85.8 in scratch runs);
+        noisy footage keeps it (``NoisyFootageConfig.open_radius``).
     min_area: smallest kept blob, fraction of the image area (unitless).
     onnx_model: path of a YOLO-seg ONNX model (``kind="onnx"``).
     onnx_conf: person score threshold; onnx_iou: NMS IoU; onnx_mask_threshold: mask logit
@@ -127,7 +130,7 @@ class SegmentationConfig:
     shadow_chroma: float = 0.03
     shadow_low: float = 0.4
     shadow_high: float = 0.95
-    open_radius: int = 1
+    open_radius: int = 0
     close_radius: int = 2
     min_area: float = 0.0004
     onnx_model: str | None = None
@@ -344,6 +347,13 @@ class ClusteringConfig:
     bearing_max_points: each view's points are thinned evenly to at most this many for the
         bearing medians (points; speed: the cluster stage costs about 25 ms more on 7 views
         at 800).
+    split_separation: a cluster is split when one view's masks in it have ground centres
+        at least this far apart, metres (:func:`dchm.clustering.split_by_masks`, our
+        addition: people merged in one view's blob and apart in another's; 0 = off).
+        0.5 (a person's width; 0.7 splits fewer): terrace-dev every other frame 75.2 ->
+        75.7, MultiviewX sample 67.0 -> 67.4, synthetic 85.5 unchanged (scratch runs,
+        shipped ONNX).
+    split_min_points: a mask names a person of that split with at least this many points.
     """
 
     tau_cluster: int = 10
@@ -363,9 +373,13 @@ class ClusteringConfig:
     bearing_depth_weight: float = 0.05
     bearing_iterations: int = 2
     bearing_max_points: int = 800
+    split_separation: float = 0.5
+    split_min_points: int = 20
 
     def __post_init__(self) -> None:
         _num(self, "tau_cluster", 0, integer=True)
+        _num(self, "split_separation", 0)
+        _num(self, "split_min_points", 1, integer=True)
         _choice(self, "position", ("median", "bearings"))
         _num(self, "bearing_lateral", 0, lo_open=True)
         _num(self, "bearing_depth_window", 0, lo_open=True)
@@ -460,6 +474,10 @@ class NoisyFootageConfig:
         duplicates from views that disagree on the distance; bearing positions bring those
         together, and 0.45 merges fewer neighbours (terrace-dev, every other frame,
         cardboard: MODA 72.6 against 70.6).
+    open_radius: the segmentation's morphological opening radius then used (pixels at
+        processing resolution, :class:`SegmentationConfig` ``open_radius``): noise speckles
+        need it (terrace-dev, every other frame: 75.7 with it, 74.8 without), clean footage
+        loses thin and far people to it.
     drop_cut_bottom: blobs that touch the image's bottom row give no points (their feet are
         out of the picture, so cardboard depth places them too near the camera); the other
         views place those people. Off: on terrace-dev it halved the offset errors (28 -> 16)
@@ -475,6 +493,7 @@ class NoisyFootageConfig:
     min_confidence: float = 0.25
     multiview_confidence: float = 0.1
     nms_radius: float = 0.45
+    open_radius: int = 1
     drop_cut_bottom: bool = False
 
     def __post_init__(self) -> None:
@@ -489,6 +508,7 @@ class NoisyFootageConfig:
         _num(self, "min_confidence", 0)
         _num(self, "multiview_confidence", 0)
         _num(self, "nms_radius", 0)
+        _num(self, "open_radius", 0, 100, integer=True)
 
 
 @dataclass(frozen=True)

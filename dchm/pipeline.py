@@ -35,6 +35,7 @@ from .clustering import (
     cluster_view_counts,
     crop_to_area,
     ground_nms,
+    split_by_masks,
 )
 from .config import ClusteringConfig, DetectorConfig, FusionConfig
 from .consistency import GateStats, select_consistent_depth
@@ -67,6 +68,7 @@ from .segmentation import (
     GivenSegmenter,
     SegmentationError,
     Segmenter,
+    clean_foreground,
     make_segmenter,
     resize_labels,
 )
@@ -196,6 +198,15 @@ class Detector:
                 masks: Mapping[str, np.ndarray] | None = None) -> list[np.ndarray]:
         """Label images at processing resolution, one per camera (calibration order)."""
         out = []
+        if masks is None and isinstance(self.segmenter, BackgroundSegmenter):
+            # every view's foreground first: it updates the noise floor that decides the
+            # morphology (the noisy-footage opening), then the same cleaning for all views
+            seg = self.segmenter
+            fgs = [seg.foreground(images[cam.name], cam.name) for cam in self.cameras]
+            scfg = seg.config
+            if self.noisy and scfg.open_radius != self.config.noisy.open_radius:
+                scfg = dataclasses.replace(scfg, open_radius=self.config.noisy.open_radius)
+            return [np.asarray(clean_foreground(fg, scfg), np.int32) for fg in fgs]
         for cam in self.cameras:
             if masks is not None:
                 try:
@@ -422,7 +433,9 @@ class Detector:
                  cc: ClusteringConfig | None = None) -> list[Detection]:
         cc = cc or self.config.clustering
         xy = g.means[:, :2]
-        clusters = cluster_by_id(xy, ids, cc)
+        clusters = split_by_masks(cluster_by_id(xy, ids, cc), xy, g.view, g.label,
+                                  separation=cc.split_separation,
+                                  min_points=cc.split_min_points, tau_cluster=cc.tau_cluster)
         if not clusters:
             return []
         counts = cluster_view_counts(clusters, g.view, len(self.cameras))

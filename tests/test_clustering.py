@@ -15,6 +15,7 @@ from dchm.clustering import (
     dbscan_ground,
     expected_points,
     ground_nms,
+    split_by_masks,
 )
 from dchm.config import ClusteringConfig, ConfigError, FootpointConfig
 from dchm.footpoint import cluster_foot_points, foot_pixels, foot_points
@@ -52,6 +53,33 @@ def test_dbscan_ground_matches_plain_labels_on_separated_clouds() -> None:
     xy = np.concatenate([_disc(rng, (0, 0), 100), _disc(rng, (2, 0), 100)])
     lab = dbscan_ground(xy, eps=0.15, min_samples=4)
     assert len(set(lab[:100])) == 1 and len(set(lab[100:])) == 1 and lab[0] != lab[150]
+
+
+def test_split_by_masks_separates_people_one_view_sees_apart() -> None:
+    rng = np.random.default_rng(3)
+    a = rng.normal([0.0, 0.0], 0.08, (60, 2))
+    b = rng.normal([0.8, 0.0], 0.08, (60, 2))
+    bridge = np.stack([np.linspace(0, 0.8, 40), np.zeros(40)], axis=1)
+    xy = np.concatenate([a, b, bridge])
+    # view 0 sees the two people as two masks (labels 1, 2); view 1 as one blob (label 5)
+    views = np.array([0] * 30 + [1] * 30 + [0] * 30 + [1] * 30 + [1] * 40)
+    labels = np.array([1] * 30 + [5] * 30 + [2] * 30 + [5] * 30 + [5] * 40)
+    one = [Cluster(np.median(xy, axis=0), np.arange(len(xy)), 7)]
+    parts = split_by_masks(one, xy, views, labels, separation=0.5, min_points=20,
+                           tau_cluster=10)
+    assert len(parts) == 2 and all(p.id == 7 for p in parts)
+    centres = sorted(float(p.centre[0]) for p in parts)
+    assert abs(centres[0]) < 0.15 and abs(centres[1] - 0.8) < 0.15
+    assert sum(p.members.size for p in parts) == len(xy)
+    # masks closer than the separation (one person cut in two by a post) stay one cluster
+    near = split_by_masks(one, xy, views, labels, separation=1.0, min_points=20,
+                          tau_cluster=10)
+    assert len(near) == 1 and near[0] is one[0]
+    # too few points in a mask to name a person, or the split switched off
+    assert len(split_by_masks(one, xy, views, labels, separation=0.5, min_points=31,
+                              tau_cluster=10)) == 1
+    assert split_by_masks(one, xy, views, labels, separation=0.0, min_points=20,
+                          tau_cluster=10) == one
 
 
 def test_ground_nms_keeps_the_best_within_radius() -> None:

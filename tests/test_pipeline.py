@@ -106,6 +106,26 @@ def test_box_person_with_background_and_cardboard_and_footpoint() -> None:
     assert np.hypot(r2.detections[0].x - 2.0, r2.detections[0].y - 3.0) < 0.35
 
 
+def test_noisy_footage_keeps_the_opening_that_clean_footage_drops() -> None:
+    # a 2-pixel-wide bar (a far person's leg) beside the box: clean footage keeps it (no
+    # opening), the noisy-footage setting opens it away; the box stays either way
+    calib = _calibration()
+    images, _, _ = _frame(calib)
+    bgs = {n: np.full((H, W, 3), 90, np.uint8) for n in calib.names}
+    for img in images.values():
+        img[5:45, 3:5] = (200, 40, 40)
+    found = {}
+    for mode in ("off", "on"):
+        cfg = DetectorConfig.from_dict({"noisy": {"mode": mode}})
+        det = Detector(calib, cfg, segmenter=BackgroundSegmenter(cfg.segmentation).fit(bgs),
+                       depth=CardboardDepth(cfg.depth))
+        assert det.noisy == (mode == "on")
+        labels = det.segment(images)
+        found[mode] = labels[0][5:45, 3:5] > 0
+        assert (labels[0] > 0).sum() > 100
+    assert found["off"].all() and not found["on"].any()
+
+
 def test_empty_frame_gives_no_detections() -> None:
     calib = _calibration()
     images = {n: np.full((H, W, 3), 90, np.uint8) for n in calib.names}
