@@ -232,7 +232,11 @@ class FusionConfig:
     """Back-projection and the cross-view foreground filter (DESIGN.md steps 4-5).
 
     max_side: processing resolution, longest image side in pixels (views are scaled down,
-        never up, and the intrinsics with them).
+        never up, and the intrinsics with them). A per-site choice for 1080p cameras that
+        see people far away: 960 with ``stride`` 3 found more on the MultiviewX sample
+        (66.0 -> 69.8 at 441555e, synthetic 85.5 -> 86.2, scratch runs) at about 1.25 x the
+        detector's time on 7 views (``bench/detect_ab.py --config``); 640 stays the default
+        for the latency budget.
     stride: foreground pixel subsampling step, pixels at processing resolution.
     filter_dilation: the other view's foreground is dilated by this radius (pixels at
         processing resolution) before the test, since depth is imperfect.
