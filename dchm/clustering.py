@@ -149,13 +149,11 @@ def split_by_masks(clusters: Sequence[Cluster], xy: np.ndarray, views: np.ndarra
     out: list[Cluster] = []
     for c in clusters:
         mem = c.members
-        key = views[mem] * (int(labels[mem].max()) + 1) + labels[mem]
-        masks, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-        inv = inv.reshape(-1)
+        masks, inv, cnt = unique_int_rows(np.stack([views[mem], labels[mem]], axis=1),
+                                          return_inverse=True, return_counts=True)
         best: np.ndarray | None = None
-        for v in np.unique(views[mem]):
-            idx = [i for i in np.nonzero(masks // (int(labels[mem].max()) + 1) == v)[0]
-                   if cnt[i] >= min_points]
+        for v in np.unique(masks[:, 0]):
+            idx = [i for i in np.nonzero(masks[:, 0] == v)[0] if cnt[i] >= min_points]
             if len(idx) < 2:
                 continue
             idx.sort(key=lambda i: -cnt[i])  # the mask with most points first

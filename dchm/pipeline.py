@@ -197,7 +197,6 @@ class Detector:
     def segment(self, images: Mapping[str, np.ndarray],
                 masks: Mapping[str, np.ndarray] | None = None) -> list[np.ndarray]:
         """Label images at processing resolution, one per camera (calibration order)."""
-        out = []
         if masks is None and isinstance(self.segmenter, BackgroundSegmenter):
             # every view's foreground first: it updates the noise floor that decides the
             # morphology (the noisy-footage opening), then the same cleaning for all views
@@ -207,6 +206,7 @@ class Detector:
             if self.noisy and scfg.open_radius != self.config.noisy.open_radius:
                 scfg = dataclasses.replace(scfg, open_radius=self.config.noisy.open_radius)
             return [np.asarray(clean_foreground(fg, scfg), np.int32) for fg in fgs]
+        out = []
         for cam in self.cameras:
             if masks is not None:
                 try:
