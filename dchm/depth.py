@@ -92,19 +92,20 @@ def ground_median_scale(pred: np.ndarray, ground_depth: np.ndarray,
 
 # -- cardboard ------------------------------------------------------------------------------
 def cardboard_depth(labels: np.ndarray, ground_depth: np.ndarray, window: int = 3, *,
-                    cam: Camera | None = None, half_width: float = 0.2, offset: float = 0.0
-                    ) -> np.ndarray:
+                    cam: Camera | None = None, half_width: float = 0.2, offset: float = 0.0,
+                    foot_floor: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
     """The geometric baseline: every blob stands upright where it meets the ground.
 
     One board at ``offset``: :func:`cardboard_boards` with ``offsets=(offset,)``.
     """
     return cardboard_boards(labels, ground_depth, window, cam=cam, half_width=half_width,
-                            offsets=(offset,))[0]
+                            offsets=(offset,), foot_floor=foot_floor)[0]
 
 
 def cardboard_boards(labels: np.ndarray, ground_depth: np.ndarray, window: int = 3, *,
                      cam: Camera | None = None, half_width: float = 0.2,
-                     offsets: Sequence[float] = (0.0,)) -> list[np.ndarray]:
+                     offsets: Sequence[float] = (0.0,),
+                     foot_floor: Mapping[int, np.ndarray] | None = None) -> list[np.ndarray]:
     """Cardboard depth of one view at several board offsets, the blobs' feet found once.
 
     For each label and column, the foot row is the lowest pixel of that label within
@@ -119,6 +120,10 @@ def cardboard_boards(labels: np.ndarray, ground_depth: np.ndarray, window: int =
     the optical axis). With ``cam`` the board is vertical: each pixel's depth puts it on the
     vertical plane through the foot point that faces the camera, moved ``offset`` metres
     further away (the body axis lies behind the visible foot).
+
+    ``foot_floor`` (label -> (W,) int rows, -1 = none) lowers a label's foot row in a column
+    to at least that row before the window search: feet that the mask lost but something else
+    found (a person box's bottom, :func:`dchm.box_feet.box_foot_rows`).
 
     labels: (H, W) int labels, 0 = background. ground_depth: (H, W) float metres, 0 = none.
     cam: the camera at (H, W). offsets: metres, one board per entry. Returns a list of
@@ -143,6 +148,14 @@ def cardboard_boards(labels: np.ndarray, ground_depth: np.ndarray, window: int =
     bottom = np.full((nl, W), -1, np.int64)
     np.maximum.at(bottom, (inv, cols), rows)
     present = bottom >= 0
+    if foot_floor:
+        uniq = (np.flatnonzero(np.bincount(vals, minlength=top + 1)) if top <= 1 << 20
+                else np.unique(vals))                  # label of each index, ascending
+        for key, floor in foot_floor.items():
+            i = int(np.searchsorted(uniq, int(key)))
+            if i < uniq.size and uniq[i] == int(key):
+                floor = np.clip(np.asarray(floor, np.int64).reshape(W), -1, H - 1)
+                bottom[i] = np.where(present[i], np.maximum(bottom[i], floor), -1)
     colidx = np.broadcast_to(np.arange(W), (nl, W))
     win = np.full((nl, W), int(window), np.int64)
     if cam is not None:
@@ -316,12 +329,14 @@ def card_cardboard(card: Mapping[str, Any], config: DepthConfig) -> DepthConfig:
 
 
 def view_cardboard(mask: np.ndarray, ground_depth: np.ndarray, cam: Camera,
-                   depth_config: DepthConfig | None = None) -> np.ndarray:
-    """:func:`cardboard_depth` with the settings of ``depth_config`` (H, W) metres."""
+                   depth_config: DepthConfig | None = None,
+                   foot_floor: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
+    """:func:`cardboard_depth` with the settings of ``depth_config`` (H, W) metres
+    (``foot_floor``: see :func:`cardboard_boards`)."""
     cfg = depth_config or DepthConfig()
     return cardboard_depth(np.asarray(mask), np.asarray(ground_depth, np.float32),
                            cfg.cardboard_window, cam=cam, half_width=cfg.cardboard_half_width,
-                           offset=cfg.cardboard_offset)
+                           offset=cfg.cardboard_offset, foot_floor=foot_floor)
 
 
 def board_height(cardboard: np.ndarray, cam: Camera) -> np.ndarray:

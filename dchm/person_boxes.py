@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,7 @@ __all__ = [
     "PersonBoxError",
     "PersonBoxDetector",
     "load_person_boxes",
+    "shared_person_boxes",
     "decode",
     "merge_boxes",
     "tile_grid",
@@ -368,3 +370,24 @@ def load_person_boxes(model_dir: str | Path | None = None, **kwargs: Any) -> Per
         raise PersonBoxError(f"{card_path}: field 'file' must be a file name, got {name!r}")
     model = folder / name
     return PersonBoxDetector(model, card=card, **kwargs)
+
+
+_SHARED: dict[str, PersonBoxDetector] = {}
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_person_boxes(model_dir: str | Path | None = None) -> PersonBoxDetector:
+    """The person-box detector of a model folder (default: the shipped models), loaded once
+    per process and shared by every caller (detectors of all scenes, the service's
+    lifespan). Thresholds are per call (:meth:`PersonBoxDetector.detect`'s
+    ``score_threshold``), so one session serves all. Raises :class:`PersonBoxError` as
+    :func:`load_person_boxes`."""
+    from .models import SHIPPED_MODELS_DIR
+
+    key = str(Path(model_dir).resolve() if model_dir is not None else SHIPPED_MODELS_DIR)
+    with _SHARED_LOCK:
+        det = _SHARED.get(key)
+        if det is None:
+            det = load_person_boxes(model_dir, score_threshold=0.0)
+            _SHARED[key] = det
+        return det

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .box_feet import box_foot_rows
 from .calibration import Calibration, Camera
 from .clustering import (
     cluster_by_id,
@@ -62,6 +63,7 @@ from .geometry import ground_depth_map
 from .imageio import shrink_image
 from .localisation import bearing_positions
 from .matching import match_labels
+from .person_boxes import PersonBoxDetector, PersonBoxError, shared_person_boxes
 from .plausibility import plausible_blobs, view_support
 from .segmentation import (
     BackgroundSegmenter,
@@ -131,13 +133,23 @@ class Detector:
     segmenter: a :class:`~dchm.segmentation.Segmenter`; default from
         ``config.segmentation`` (an unfitted background model learns online).
     depth: a :class:`~dchm.depth.DepthProvider`; default from ``config.depth``.
+    person_boxes: the person detector of ``config.box_feet``; default: the shipped one
+        (:func:`~dchm.person_boxes.shared_person_boxes`, loaded once per process), loaded
+        here when ``box_feet.mode`` is ``"on"`` (a missing model is then an error) and at
+        first need for ``"auto"`` (a missing model then only logs a warning and the feet
+        stay the masks').
     """
 
     def __init__(self, calibration: Calibration, config: DetectorConfig | None = None,
-                 segmenter: Segmenter | None = None, depth: DepthProvider | None = None
-                 ) -> None:
+                 segmenter: Segmenter | None = None, depth: DepthProvider | None = None,
+                 person_boxes: PersonBoxDetector | None = None) -> None:
         self.calibration = calibration
         self.config = config or DetectorConfig()
+        self._person_boxes = person_boxes
+        self._boxes_missing = False
+        if self._person_boxes is None and self.config.box_feet.mode == "on" \
+                and self.config.method == "dchm":
+            self._person_boxes = shared_person_boxes()
         self.segmenter: Segmenter = segmenter or make_segmenter(self.config.segmentation)
         if isinstance(self.segmenter, BackgroundSegmenter):
             self.segmenter.auto_observe = False   # detect() observes with its final masks
@@ -225,14 +237,18 @@ class Detector:
 
     def estimate_depth(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
                        depths: Mapping[str, np.ndarray] | None = None,
-                       boards: list[np.ndarray] | None = None) -> list[np.ndarray]:
+                       boards: list[np.ndarray] | None = None,
+                       floors: list[dict[int, np.ndarray]] | None = None) -> list[np.ndarray]:
         """Depth maps at processing resolution (metres), one per camera.
 
         boards: optional cardboard depth per camera made with the depth network's own
         cardboard settings (the second list of :meth:`board_pair`), handed to an
         :class:`~dchm.depth.OnnxDepth` so that it does not compute them again.
+        floors: optional feet from person boxes per camera (:meth:`foot_floors`); cardboard
+        depth stands its boards on them.
         """
         share = boards is not None and isinstance(self.depth, OnnxDepth)
+        # floors with a network that builds its own boards: they get the floors too
         out = []
         for j, cam in enumerate(self.cameras):
             if depths is not None:
@@ -244,10 +260,16 @@ class Detector:
             if isinstance(self.depth, OracleDepth) and cam.name not in self.depth.depths:
                 raise FrameSetError(f"camera {cam.name!r}: oracle depth needs depths with the "
                                     "frame set")
-            if share:
+            if floors is not None and isinstance(self.depth, CardboardDepth):
+                d = view_cardboard(labels[j], self.ground_depth[j], cam, self.depth.config,
+                                   foot_floor=floors[j])
+            elif share or (floors is not None and isinstance(self.depth, OnnxDepth)):
+                board = boards[j] if share else view_cardboard(  # type: ignore[index]
+                    labels[j], self.ground_depth[j], cam, self.depth.config,  # type: ignore[attr-defined]
+                    foot_floor=floors[j])  # type: ignore[index]
                 d = self.depth.estimate(images[cam.name], cam,  # type: ignore[call-arg]
                                         ground_depth=self.ground_depth[j], mask=labels[j],
-                                        cardboard=boards[j])  # type: ignore[index]
+                                        cardboard=board)
             else:
                 d = self.depth.estimate(images[cam.name], cam,
                                         ground_depth=self.ground_depth[j], mask=labels[j])
@@ -314,9 +336,10 @@ class Detector:
             return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)))
 
         t = time.perf_counter()
+        floors = self.foot_floors(small, labels) if own and depths is None else None
         gate = depths is None and self.gated
-        boards, net_boards = self.board_pair(labels) if gate else (None, None)
-        depth = self.estimate_depth(small, labels, depths, net_boards)
+        boards, net_boards = self.board_pair(labels, floors) if gate else (None, None)
+        depth = self.estimate_depth(small, labels, depths, net_boards, floors)
         tm["depth"] = _ms(t)
 
         t = time.perf_counter()
@@ -369,27 +392,73 @@ class Detector:
         return bool(self.config.depth.consistency_gate) and not isinstance(
             self.depth, (CardboardDepth, OracleDepth))
 
-    def cardboards(self, labels: list[np.ndarray]) -> list[np.ndarray]:
-        """Cardboard depth per camera at processing resolution (``config.depth`` settings)."""
-        return [view_cardboard(lab, self.ground_depth[j], cam, self.config.depth)
+    def cardboards(self, labels: list[np.ndarray],
+                   floors: list[dict[int, np.ndarray]] | None = None) -> list[np.ndarray]:
+        """Cardboard depth per camera at processing resolution (``config.depth`` settings;
+        ``floors``: feet from person boxes per camera, :meth:`foot_floors`)."""
+        return [view_cardboard(lab, self.ground_depth[j], cam, self.config.depth,
+                               foot_floor=floors[j] if floors is not None else None)
                 for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
 
-    def board_pair(self, labels: list[np.ndarray]
+    @property
+    def box_feet_on(self) -> bool:
+        """Whether feet come from person boxes too (``config.box_feet``: on, off, or auto:
+        where the stricter filters for noisy footage are, :attr:`noisy`)."""
+        mode = self.config.box_feet.mode
+        return self.config.method == "dchm" and (mode == "on" or (mode == "auto" and self.noisy))
+
+    def person_box_detector(self) -> PersonBoxDetector | None:
+        """The person detector (loaded at first need); ``None`` when the model is missing."""
+        if self._person_boxes is None and not self._boxes_missing:
+            try:
+                self._person_boxes = shared_person_boxes()
+            except PersonBoxError as exc:
+                self._boxes_missing = True
+                log.warning("box feet off: %s", exc)
+        return self._person_boxes
+
+    def foot_floors(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray]
+                    ) -> list[dict[int, np.ndarray]] | None:
+        """Per camera, the feet person boxes give the blobs (label -> (W,) foot rows, -1 =
+        none; :func:`dchm.box_feet.box_foot_rows`), or ``None`` when :attr:`box_feet_on` is
+        false or there is no person detector. ``images`` at processing resolution."""
+        if not self.box_feet_on:
+            return None
+        det = self.person_box_detector()
+        if det is None:
+            return None
+        bc = self.config.box_feet
+        out = []
+        for lab, cam in zip(labels, self.cameras, strict=True):
+            lab = np.asarray(lab)
+            if not (lab > 0).any():
+                out.append({})
+                continue
+            boxes, _ = det.detect(images[cam.name], score_threshold=bc.score_threshold)
+            out.append(box_foot_rows(lab, boxes, core=bc.core, contain=bc.contain,
+                                     top_margin=bc.top_margin,
+                                     bottom_margin=bc.bottom_margin, min_gap=bc.min_gap))
+        return out
+
+    def board_pair(self, labels: list[np.ndarray],
+                   floors: list[dict[int, np.ndarray]] | None = None
                    ) -> tuple[list[np.ndarray], list[np.ndarray] | None]:
         """The gate's cardboard boards (:meth:`cardboards`) and, for an
         :class:`~dchm.depth.OnnxDepth` whose card differs from ``config.depth`` only in the
         board offset (or not at all), the network's boards from the same feet (one
         :func:`~dchm.depth.cardboard_boards` call per view); ``None`` for other providers,
-        which build their own."""
+        which build their own. ``floors``: feet from person boxes per camera
+        (:meth:`foot_floors`), used by both."""
         dc = self.config.depth
         nc = self.depth.config if isinstance(self.depth, OnnxDepth) else None
         if nc is None or (nc.cardboard_window, nc.cardboard_half_width) != (
                 dc.cardboard_window, dc.cardboard_half_width):
-            return self.cardboards(labels), None
+            return self.cardboards(labels, floors), None
         pairs = [cardboard_boards(np.asarray(lab), np.asarray(self.ground_depth[j], np.float32),
                                   dc.cardboard_window, cam=cam,
                                   half_width=dc.cardboard_half_width,
-                                  offsets=(dc.cardboard_offset, nc.cardboard_offset))
+                                  offsets=(dc.cardboard_offset, nc.cardboard_offset),
+                                  foot_floor=floors[j] if floors is not None else None)
                  for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
         return [p[0] for p in pairs], [p[1] for p in pairs]
 

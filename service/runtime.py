@@ -52,6 +52,7 @@ __all__ = [
     "reduced_calibration",
     "detector_config",
     "build_detector",
+    "preload_person_boxes",
     "load_model",
 ]
 
@@ -323,6 +324,22 @@ def detector_config(config: Mapping[str, Any] | None, *, segmenter: str, depth: 
         raise ServiceInputError(f"config: {exc}") from None
 
 
+def preload_person_boxes() -> str | None:
+    """Load the shipped person-box detector once for the process (the detectors of every
+    scene share it, :func:`dchm.person_boxes.shared_person_boxes`; ``box_feet`` uses it on
+    noisy footage). Returns its name, or ``None`` with a warning when it cannot be loaded
+    (detection then keeps the masks' feet)."""
+    from dchm.person_boxes import PersonBoxError, shared_person_boxes
+
+    try:
+        det = shared_person_boxes()
+    except PersonBoxError as exc:
+        log.warning("person boxes unavailable, box feet off: %s", exc)
+        return None
+    log.info("loaded person-box model %s (%s)", det.name, det.path)
+    return det.name
+
+
 def build_detector(
     calibration: Calibration,
     *,
@@ -480,6 +497,9 @@ class Runtime:
         if model is not None and self.models.default is None:
             self.models.default = model
         self.model_error = model_error
+        #: name of the person-box model preloaded by :meth:`start` (``None``: not loaded
+        #: yet; detectors then load it at first need)
+        self.person_boxes: str | None = None
         self.store: SceneStore = store or InMemorySceneStore(settings.max_scenes)
         self.admission = Admission(settings.workers, settings.max_queue)
         self._detectors: dict[str, Prepared] = {}
@@ -507,6 +527,7 @@ class Runtime:
             log.info("loaded depth model %s (%s)", model.name, path)
         runtime = cls(settings, model)
         log.info("model folder %s: %s", runtime.models.folder, runtime.models.available())
+        runtime.person_boxes = preload_person_boxes()
         return runtime
 
     @property

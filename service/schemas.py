@@ -64,6 +64,8 @@ class HealthResponse(BaseModel):
     memory_mb: float = Field(..., description="memory the scenes' and ad-hoc detectors keep "
                              "(estimate), MiB")
     model_note: str | None = Field(None, description="why no model is loaded, when none is")
+    person_boxes: str | None = Field(None, description="the person-box model loaded for "
+                                     "feet that masks lose (config box_feet), if any")
     depth_default: str = Field(..., description="depth provider for scenes that choose none")
     segmenter_default: str
     method_default: str

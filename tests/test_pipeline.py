@@ -162,3 +162,45 @@ def test_synthetic_scene_given_masks_oracle_depth(tmp_path: Path) -> None:
     # the service default: background segmentation + cardboard depth
     r_card = evaluate_mod(gt_rows, np.array(pred_card).reshape(-1, 3), frames=ds.frames)
     assert r_card.recall >= 60 and r_card.precision >= 70, r_card.summary()
+
+
+class _FixedBoxes:
+    """A person detector that returns given boxes per view, in calibration order."""
+
+    def __init__(self, boxes: list[np.ndarray]) -> None:
+        self.boxes, self.calls = boxes, 0
+
+    def detect(self, image: np.ndarray, *, score_threshold: float | None = None):
+        b = self.boxes[self.calls % len(self.boxes)]
+        self.calls += 1
+        return b, np.ones(len(b), np.float32)
+
+
+def test_box_feet_put_a_person_whose_legs_fade_back_on_their_feet() -> None:
+    # the lower 40 % of the person has the floor's colour in every view: the masks end at
+    # the hips and cardboard depth stands them metres too far; a person box (here the
+    # rendered person's bounding box) gives the feet back
+    calib = _calibration()
+    images, masks, _ = _frame(calib)
+    boxes = []
+    for cam in calib.cameras:
+        rows, cols = np.nonzero(masks[cam.name])
+        top, bottom = rows.min(), rows.max()
+        cut = int(bottom - 0.4 * (bottom - top))
+        images[cam.name][cut:][masks[cam.name][cut:] > 0] = 90
+        boxes.append(np.array([[cols.min(), top, cols.max() + 1, bottom + 1]], np.float32))
+    bgs = {n: np.full((H, W, 3), 90, np.uint8) for n in calib.names}
+    err = {}
+    for mode in ("off", "on", "auto"):
+        cfg = DetectorConfig.from_dict({"fusion": {"stride": 1}, "box_feet": {"mode": mode},
+                                        "noisy": {"mode": "off"}})
+        fake = _FixedBoxes(boxes)
+        det = Detector(calib, cfg, segmenter=BackgroundSegmenter(cfg.segmentation).fit(bgs),
+                       depth=CardboardDepth(cfg.depth), person_boxes=fake)  # type: ignore[arg-type]
+        res = det.detect(images)
+        assert det.box_feet_on == (mode == "on")
+        assert fake.calls == (len(calib.cameras) if mode == "on" else 0)
+        d = min(res.detections, key=lambda d: np.hypot(d.x - 2.0, d.y - 3.0), default=None)
+        err[mode] = np.inf if d is None else float(np.hypot(d.x - 2.0, d.y - 3.0))
+    assert err["on"] < 0.35 < err["off"]
+    assert err["auto"] == err["off"]       # clean footage: auto leaves the masks' feet

@@ -96,6 +96,10 @@ def test_health_without_model_says_depth_falls_back(client: TestClient) -> None:
     assert h["scenes"] == 0
     assert h["queue"]["workers"] == 2 and h["queue"]["max_queue"] == 4
     assert h["queue"]["in_flight"] == 0
+    # the shipped person-box model is loaded once in the lifespan and shared by all scenes
+    from dchm.person_boxes import shared_person_boxes
+
+    assert h["person_boxes"] == shared_person_boxes().name == "person-boxes"
 
 
 def test_openapi_lists_every_route_with_schemas(client: TestClient) -> None:

@@ -33,6 +33,7 @@ def health(runtime: RuntimeDep, request: Request) -> HealthResponse:
                            loaded=sorted(runtime.models.loaded())),
         memory_mb=round(runtime.memory_bytes() / 2**20, 3),
         model_note=None if m else note,
+        person_boxes=runtime.person_boxes,
         depth_default=runtime.depth_default,
         segmenter_default=runtime.settings.segmenter_default,
         method_default=runtime.settings.method_default,

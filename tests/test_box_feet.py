@@ -1,0 +1,82 @@
+"""Feet from person boxes (dchm.box_feet) and the cardboard boards that stand on them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dchm.box_feet import box_foot_rows
+from dchm.depth import cardboard_boards, cardboard_depth
+
+H, W = 60, 80
+
+
+def _ground() -> np.ndarray:
+    """Ground depth growing towards the bottom rows (near), 0 on the top 10 rows (sky)."""
+    rows = np.arange(H, dtype=np.float32)
+    gd = np.where(rows >= 10, 100.0 / np.maximum(rows - 5.0, 1.0), 0.0).astype(np.float32)
+    return np.repeat(gd[:, None], W, axis=1)
+
+
+def _edge_depth(row: int) -> float:
+    """The cardboard's depth for a foot on ``row`` (the ground at the pixel's lower edge)."""
+    return (100.0 / (row - 5.0) + 100.0 / (row + 1 - 5.0)) / 2
+
+
+def test_a_box_lowers_the_feet_of_a_blob_that_lost_its_legs() -> None:
+    lab = np.zeros((H, W), np.int32)
+    lab[12:30, 20:30] = 4              # head and torso: the legs (rows 30-49) were not segmented
+    box = np.array([[18.0, 11.0, 32.0, 50.0]])   # the person detector's box: feet on row 49
+    floors = box_foot_rows(lab, box)
+    assert set(floors) == {4}
+    fl = floors[4]
+    core = slice(int(np.floor(18 + 0.2 * 14)), int(np.ceil(32 - 0.2 * 14)))
+    assert (fl[core][lab[:, core].any(axis=0)] == 49).all()
+    assert (fl[:18] == -1).all() and (fl[33:] == -1).all()
+    d0 = cardboard_depth(lab, _ground(), window=0)
+    d1 = cardboard_depth(lab, _ground(), window=0, foot_floor=floors)
+    # without the box the blob stands on its hips (row 29), with it on its feet (row 49)
+    assert d0[20, 25] == pytest.approx(_edge_depth(29))
+    assert d1[20, 25] == pytest.approx(_edge_depth(49))
+    assert d1[20, 25] < d0[20, 25]
+
+
+def test_a_box_leaves_blobs_that_have_their_feet_or_are_someone_else() -> None:
+    lab = np.zeros((H, W), np.int32)
+    lab[12:49, 10:20] = 1              # whole person: feet on row 48, box bottom row 49
+    lab[2:45, 40:50] = 2               # a blob taller than the box above it (not this person)
+    lab[30:40, 60:70] = 3              # a blob outside every box
+    boxes = np.array([[8.0, 11.0, 22.0, 50.0],     # holds label 1, feet already there
+                      [38.0, 20.0, 52.0, 56.0]])   # label 2 starts far above this box
+    assert box_foot_rows(lab, boxes) == {}
+    # ... and a blob below the gap threshold is left alone, one above it is lowered
+    assert box_foot_rows(lab, boxes[:1], min_gap=0.0) != {}
+
+
+def test_box_feet_change_only_the_blob_they_hold_and_nothing_without_boxes() -> None:
+    lab = np.zeros((H, W), np.int32)
+    lab[12:30, 20:30] = 4
+    lab[20:45, 50:60] = 7
+    gd = _ground()
+    floors = box_foot_rows(lab, np.array([[18.0, 11.0, 32.0, 50.0]]))
+    plain = cardboard_boards(lab, gd, 3, offsets=(0.0, 0.15))
+    with_f = cardboard_boards(lab, gd, 3, offsets=(0.0, 0.15), foot_floor=floors)
+    for a, b in zip(plain, with_f, strict=True):
+        np.testing.assert_array_equal(a[lab == 7], b[lab == 7])
+        assert (b[lab == 4] < a[lab == 4]).all()
+        assert (b[lab == 0] == 0).all()
+    assert box_foot_rows(lab, np.zeros((0, 4))) == {}
+    none = cardboard_boards(lab, gd, 3, foot_floor={})
+    np.testing.assert_array_equal(none[0], plain[0])
+    # a floor for a label the image does not hold is ignored
+    ghost = cardboard_boards(lab, gd, 3, foot_floor={99: np.full(W, 55)})
+    np.testing.assert_array_equal(ghost[0], plain[0])
+
+
+def test_box_foot_rows_rejects_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="labels"):
+        box_foot_rows(np.zeros(5, np.int32), np.zeros((0, 4)))
+    with pytest.raises(ValueError, match="core"):
+        box_foot_rows(np.zeros((H, W), np.int32), np.zeros((0, 4)), core=0.0)
+    with pytest.raises(ValueError, match="contain"):
+        box_foot_rows(np.zeros((H, W), np.int32), np.zeros((0, 4)), contain=1.5)
