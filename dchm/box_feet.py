@@ -30,7 +30,7 @@ __all__ = ["box_foot_rows"]
 
 def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
                   contain: float = 0.9, top_margin: float = 0.1, bottom_margin: float = 0.05,
-                  min_gap: float = 0.1) -> dict[int, np.ndarray]:
+                  min_gap: float = 0.1, foot_shift: float = 0.0) -> dict[int, np.ndarray]:
     """Per label, the foot row each column should stand on, from person boxes.
 
     Parameters
@@ -45,11 +45,14 @@ def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
     min_gap: a box lowers a column's foot only when its bottom row lies more than this
         fraction of the box's height below the label's lowest pixel there (else the mask
         has the feet, and the box is just loose).
+    foot_shift: the feet stand this fraction of the box's height above its bottom edge
+        (boxes are loose below the feet too).
 
     Returns
     -------
     label -> (W,) int64 foot rows (-1 where no box speaks); only labels with at least one
-    column lowered. Rows are the box's last pixel row, ``ceil(y2) - 1``, clipped to the image.
+    column lowered. Rows are the last pixel row above the shifted bottom,
+    ``ceil(y2 - foot_shift * (y2 - y1)) - 1``, clipped to the image.
     """
     lab = np.asarray(labels)
     if lab.ndim != 2:
@@ -76,7 +79,7 @@ def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
         vals = strip[rows, cols]
         r_top = y1 - top_margin * h
         r_bot = y2 + bottom_margin * h
-        foot = int(np.clip(np.ceil(y2) - 1, 0, H - 1))
+        foot = int(np.clip(np.ceil(y2 - foot_shift * h) - 1, 0, H - 1))
         inside = (rows + 0.5 >= r_top) & (rows + 0.5 <= r_bot)
         for v in np.unique(vals):
             sel = vals == v

@@ -554,9 +554,13 @@ class BoxFeetConfig:
         sites it costs MultiviewX 74.4 -> 68.8 and the synthetic scene 85.8 -> 83.0.
     score_threshold: boxes with a lower score are ignored ([0, 1]; 0.3: terrace-dev recall
         74 %, precision 96.5 % at IoU 0.3, ``bench/results/person_boxes.md``).
-    core, contain, top_margin, bottom_margin, min_gap: :func:`dchm.box_feet.box_foot_rows`
-        (fractions of a box's width / height). min_gap 0.2 (0.1: 76.6 on the test split, as
-        0.2, with more offset errors).
+    core, contain, top_margin, bottom_margin, min_gap, foot_shift:
+        :func:`dchm.box_feet.box_foot_rows` (fractions of a box's width / height). min_gap 0.2
+        (0.1: 76.6 on the test split, as 0.2, with more offset errors). foot_shift 0.03: the
+        boxes' looseness below the feet, measured without labels as the median gap between
+        a box's bottom and the lowest pixel of the blobs it holds that kept their feet
+        (terrace-dev, every third frame: 0.028 of the box height, quartiles 0 / 0.07);
+        terrace-dev all frames 81.4 (0) -> 82.9 (MODP 59.8 -> 61.3).
     """
 
     mode: Literal["auto", "on", "off"] = "auto"
@@ -566,6 +570,7 @@ class BoxFeetConfig:
     top_margin: float = 0.1
     bottom_margin: float = 0.05
     min_gap: float = 0.2
+    foot_shift: float = 0.03
 
     def __post_init__(self) -> None:
         _choice(self, "mode", ("auto", "on", "off"))
@@ -575,6 +580,7 @@ class BoxFeetConfig:
         _num(self, "top_margin", 0, 1)
         _num(self, "bottom_margin", 0, 1)
         _num(self, "min_gap", 0, 1)
+        _num(self, "foot_shift", -0.5, 0.5)
 
 
 _SECTIONS: dict[str, type] = {

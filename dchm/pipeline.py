@@ -437,7 +437,8 @@ class Detector:
             boxes, _ = det.detect(images[cam.name], score_threshold=bc.score_threshold)
             out.append(box_foot_rows(lab, boxes, core=bc.core, contain=bc.contain,
                                      top_margin=bc.top_margin,
-                                     bottom_margin=bc.bottom_margin, min_gap=bc.min_gap))
+                                     bottom_margin=bc.bottom_margin, min_gap=bc.min_gap,
+                                     foot_shift=bc.foot_shift))
         return out
 
     def board_pair(self, labels: list[np.ndarray],

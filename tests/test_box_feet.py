@@ -80,3 +80,13 @@ def test_box_foot_rows_rejects_bad_arguments() -> None:
         box_foot_rows(np.zeros((H, W), np.int32), np.zeros((0, 4)), core=0.0)
     with pytest.raises(ValueError, match="contain"):
         box_foot_rows(np.zeros((H, W), np.int32), np.zeros((0, 4)), contain=1.5)
+
+
+def test_foot_shift_raises_the_feet_above_a_loose_box_bottom() -> None:
+    lab = np.zeros((H, W), np.int32)
+    lab[12:30, 20:30] = 4
+    box = np.array([[18.0, 10.0, 32.0, 50.0]])      # 40 px tall
+    assert (box_foot_rows(lab, box)[4] <= 49).all()
+    shifted = box_foot_rows(lab, box, foot_shift=0.1)[4]     # 4 px above the bottom edge
+    assert shifted.max() == 45
+
