@@ -17,15 +17,122 @@ the sides), and only when the blob lies within the box's rows there (``contain``
 blob, or one that only touches the box, is someone else). Where several boxes speak for one
 column the lowest bottom wins, as the lowest pixel does for the cardboard itself.
 
+People who share one blob (a group, one behind the other) are one board at the nearest
+one's feet. :func:`split_by_boxes` cuts a blob that holds two or more boxes standing apart
+into one part per box (each pixel to the box whose centre column is nearest, in box widths)
+and stands each part on its own box's feet: the person behind gets their own distance
+instead of the front person's (terrace-dev all frames, scratch run: merged people 50 -> 24).
+
 Pure numpy; pixels at the labels' resolution, boxes ``x1, y1, x2, y2`` in pixel edges (the
 :mod:`dchm.person_boxes` convention).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
-__all__ = ["box_foot_rows"]
+__all__ = ["ViewFeet", "box_feet", "box_foot_rows", "split_by_boxes"]
+
+
+@dataclass
+class ViewFeet:
+    """What person boxes say about one view's feet, for :func:`dchm.depth.cardboard_boards`.
+
+    floor: label -> (W,) int64 rows a label's foot lies at least as low as (-1 = no word).
+    rows: label -> (W,) int64 rows a label's foot lies at exactly (-1 = no word): the parts
+        of blobs :func:`split_by_boxes` cut, each standing on its own box.
+    """
+
+    floor: dict[int, np.ndarray] = field(default_factory=dict)
+    rows: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def _holds(rows: np.ndarray, cols: np.ndarray, box: np.ndarray, core: float, contain: float,
+           top_margin: float, bottom_margin: float, min_pixels: int = 1) -> bool:
+    """Whether a blob's pixels (rows, cols) in the box's core columns lie within its rows."""
+    x1, y1, x2, y2 = box
+    h, w = y2 - y1, x2 - x1
+    c0, c1 = x1 + 0.5 * (1.0 - core) * w, x2 - 0.5 * (1.0 - core) * w
+    inc = (cols + 0.5 >= c0) & (cols + 0.5 <= c1)
+    if inc.sum() < min_pixels:
+        return False
+    r = rows[inc] + 0.5
+    return bool(((r >= y1 - top_margin * h) & (r <= y2 + bottom_margin * h)).mean() >= contain)
+
+
+def _foot_row(box: np.ndarray, foot_shift: float, height: int) -> int:
+    x1, y1, x2, y2 = box
+    return int(np.clip(np.ceil(y2 - foot_shift * (y2 - y1)) - 1, 0, height - 1))
+
+
+def _valid_boxes(boxes: np.ndarray) -> np.ndarray:
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    ok = np.isfinite(b).all(axis=1) & (b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1])
+    return b[ok]
+
+
+def split_by_boxes(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
+                   contain: float = 0.9, top_margin: float = 0.1, bottom_margin: float = 0.05,
+                   separation: float = 0.5, foot_shift: float = 0.0, min_pixels: int = 10
+                   ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """Cut blobs that hold several person boxes into one part per box.
+
+    A blob holds a box when at least ``min_pixels`` of its pixels lie in the box's core
+    columns and ``contain`` of those within the box's rows (as :func:`box_foot_rows`). A blob
+    holding two or more boxes whose centre columns lie at least ``separation`` times the
+    narrower box's width apart is cut: each pixel goes to the box whose centre column is
+    nearest, measured in that box's widths. The leftmost part keeps the blob's label, the
+    others get new labels above the image's largest.
+
+    Returns the new (H, W) labels (a copy; the input is not changed) and, per part, its foot
+    rows (label -> (W,) int64: the box's foot row, ``foot_shift`` above its bottom edge, in
+    the part's columns, -1 elsewhere).
+    """
+    lab = np.asarray(labels)
+    if lab.ndim != 2:
+        raise ValueError(f"labels: expected (H, W), got shape {lab.shape}")
+    b = _valid_boxes(boxes)
+    H, W = lab.shape
+    out = lab.copy()
+    rows_of: dict[int, np.ndarray] = {}
+    if len(b) < 2 or not (lab > 0).any():
+        return out, rows_of
+    nxt = int(lab.max()) + 1
+    rr, cc = np.nonzero(lab > 0)
+    vv = lab[rr, cc]
+    order = np.argsort(vv, kind="stable")
+    rr, cc, vv = rr[order], cc[order], vv[order]
+    starts = np.flatnonzero(np.r_[True, vv[1:] != vv[:-1]])
+    ends = np.r_[starts[1:], vv.size]
+    for s, e in zip(starts, ends, strict=True):
+        ys, xs = rr[s:e], cc[s:e]
+        held = [i for i in range(len(b))
+                if _holds(ys, xs, b[i], core, contain, top_margin, bottom_margin, min_pixels)]
+        if len(held) < 2:
+            continue
+        hb = b[held]
+        cx = 0.5 * (hb[:, 0] + hb[:, 2])
+        bw = hb[:, 2] - hb[:, 0]
+        k = np.argsort(cx, kind="stable")
+        hb, cx, bw = hb[k], cx[k], bw[k]
+        if (np.diff(cx) / np.minimum(bw[:-1], bw[1:])).min() < separation:
+            continue
+        part = np.argmin(np.abs(xs[:, None] + 0.5 - cx[None, :]) / bw[None, :], axis=1)
+        for j in range(len(hb)):
+            sel = part == j
+            if not sel.any():
+                continue
+            if j == 0:
+                new = int(vv[s])
+            else:
+                new, nxt = nxt, nxt + 1
+            out[ys[sel], xs[sel]] = new
+            fr = np.full(W, -1, np.int64)
+            fr[np.unique(xs[sel])] = _foot_row(hb[j], foot_shift, H)
+            rows_of[new] = fr
+    return out, rows_of
 
 
 def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
@@ -79,7 +186,7 @@ def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
         vals = strip[rows, cols]
         r_top = y1 - top_margin * h
         r_bot = y2 + bottom_margin * h
-        foot = int(np.clip(np.ceil(y2 - foot_shift * h) - 1, 0, H - 1))
+        foot = _foot_row(np.array([x1, y1, x2, y2]), foot_shift, H)
         inside = (rows + 0.5 >= r_top) & (rows + 0.5 <= r_bot)
         for v in np.unique(vals):
             sel = vals == v
@@ -94,3 +201,23 @@ def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
             seg = fl[c0:c1]
             seg[lower] = np.maximum(seg[lower], foot)
     return out
+
+
+def box_feet(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6, contain: float = 0.9,
+             top_margin: float = 0.1, bottom_margin: float = 0.05, min_gap: float = 0.1,
+             foot_shift: float = 0.0, separation: float = 0.5
+             ) -> tuple[np.ndarray, ViewFeet]:
+    """One view: blobs cut by :func:`split_by_boxes` (``separation`` 0 = no cutting), then
+    :func:`box_foot_rows` for the blobs that were not cut. Returns the (H, W) labels (a copy)
+    and their :class:`ViewFeet`."""
+    kw = {"core": core, "contain": contain, "top_margin": top_margin,
+          "bottom_margin": bottom_margin}
+    if separation > 0:
+        lab, rows = split_by_boxes(labels, boxes, separation=separation, foot_shift=foot_shift,
+                                   **kw)
+    else:
+        lab, rows = np.asarray(labels).copy(), {}
+    floor = box_foot_rows(lab, boxes, min_gap=min_gap, foot_shift=foot_shift, **kw)
+    for k in rows:
+        floor.pop(k, None)
+    return lab, ViewFeet(floor, rows)

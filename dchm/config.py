@@ -561,6 +561,10 @@ class BoxFeetConfig:
         a box's bottom and the lowest pixel of the blobs it holds that kept their feet
         (terrace-dev, every third frame: 0.028 of the box height, quartiles 0 / 0.07);
         terrace-dev all frames 81.4 (0) -> 82.9 (MODP 59.8 -> 61.3).
+    split_separation: a blob that holds two or more boxes whose centre columns lie at least
+        this many (narrower) box widths apart is cut into one part per box, each standing on
+        its own box's feet (:func:`dchm.box_feet.split_by_boxes`; 0 = never). 0.5: terrace-dev
+        all frames 82.9 -> 85.0 (merged people 50 -> 24, ghosts 21 -> 11).
     """
 
     mode: Literal["auto", "on", "off"] = "auto"
@@ -571,6 +575,7 @@ class BoxFeetConfig:
     bottom_margin: float = 0.05
     min_gap: float = 0.2
     foot_shift: float = 0.03
+    split_separation: float = 0.5
 
     def __post_init__(self) -> None:
         _choice(self, "mode", ("auto", "on", "off"))
@@ -581,6 +586,7 @@ class BoxFeetConfig:
         _num(self, "bottom_margin", 0, 1)
         _num(self, "min_gap", 0, 1)
         _num(self, "foot_shift", -0.5, 0.5)
+        _num(self, "split_separation", 0, 10)
 
 
 _SECTIONS: dict[str, type] = {

@@ -93,19 +93,21 @@ def ground_median_scale(pred: np.ndarray, ground_depth: np.ndarray,
 # -- cardboard ------------------------------------------------------------------------------
 def cardboard_depth(labels: np.ndarray, ground_depth: np.ndarray, window: int = 3, *,
                     cam: Camera | None = None, half_width: float = 0.2, offset: float = 0.0,
-                    foot_floor: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
+                    foot_floor: Mapping[int, np.ndarray] | None = None,
+                    foot_rows: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
     """The geometric baseline: every blob stands upright where it meets the ground.
 
     One board at ``offset``: :func:`cardboard_boards` with ``offsets=(offset,)``.
     """
     return cardboard_boards(labels, ground_depth, window, cam=cam, half_width=half_width,
-                            offsets=(offset,), foot_floor=foot_floor)[0]
+                            offsets=(offset,), foot_floor=foot_floor, foot_rows=foot_rows)[0]
 
 
 def cardboard_boards(labels: np.ndarray, ground_depth: np.ndarray, window: int = 3, *,
                      cam: Camera | None = None, half_width: float = 0.2,
                      offsets: Sequence[float] = (0.0,),
-                     foot_floor: Mapping[int, np.ndarray] | None = None) -> list[np.ndarray]:
+                     foot_floor: Mapping[int, np.ndarray] | None = None,
+                     foot_rows: Mapping[int, np.ndarray] | None = None) -> list[np.ndarray]:
     """Cardboard depth of one view at several board offsets, the blobs' feet found once.
 
     For each label and column, the foot row is the lowest pixel of that label within
@@ -123,7 +125,9 @@ def cardboard_boards(labels: np.ndarray, ground_depth: np.ndarray, window: int =
 
     ``foot_floor`` (label -> (W,) int rows, -1 = none) lowers a label's foot row in a column
     to at least that row before the window search: feet that the mask lost but something else
-    found (a person box's bottom, :func:`dchm.box_feet.box_foot_rows`).
+    found (a person box's bottom, :func:`dchm.box_feet.box_foot_rows`). ``foot_rows`` (same
+    form) sets it to that row, higher or lower (a part of a blob cut per person,
+    :func:`dchm.box_feet.split_by_boxes`, stands on its own person's feet).
 
     labels: (H, W) int labels, 0 = background. ground_depth: (H, W) float metres, 0 = none.
     cam: the camera at (H, W). offsets: metres, one board per entry. Returns a list of
@@ -148,14 +152,17 @@ def cardboard_boards(labels: np.ndarray, ground_depth: np.ndarray, window: int =
     bottom = np.full((nl, W), -1, np.int64)
     np.maximum.at(bottom, (inv, cols), rows)
     present = bottom >= 0
-    if foot_floor:
+    if foot_floor or foot_rows:
         uniq = (np.flatnonzero(np.bincount(vals, minlength=top + 1)) if top <= 1 << 20
                 else np.unique(vals))                  # label of each index, ascending
-        for key, floor in foot_floor.items():
-            i = int(np.searchsorted(uniq, int(key)))
-            if i < uniq.size and uniq[i] == int(key):
-                floor = np.clip(np.asarray(floor, np.int64).reshape(W), -1, H - 1)
-                bottom[i] = np.where(present[i], np.maximum(bottom[i], floor), -1)
+        for given, exact in ((foot_floor, False), (foot_rows, True)):
+            for key, fr in (given or {}).items():
+                i = int(np.searchsorted(uniq, int(key)))
+                if i >= uniq.size or uniq[i] != int(key):
+                    continue                           # a label this image does not hold
+                fr = np.clip(np.asarray(fr, np.int64).reshape(W), -1, H - 1)
+                new = np.where(fr >= 0, fr, bottom[i]) if exact else np.maximum(bottom[i], fr)
+                bottom[i] = np.where(present[i], new, -1)
     colidx = np.broadcast_to(np.arange(W), (nl, W))
     win = np.full((nl, W), int(window), np.int64)
     if cam is not None:
@@ -330,13 +337,15 @@ def card_cardboard(card: Mapping[str, Any], config: DepthConfig) -> DepthConfig:
 
 def view_cardboard(mask: np.ndarray, ground_depth: np.ndarray, cam: Camera,
                    depth_config: DepthConfig | None = None,
-                   foot_floor: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
+                   foot_floor: Mapping[int, np.ndarray] | None = None,
+                   foot_rows: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
     """:func:`cardboard_depth` with the settings of ``depth_config`` (H, W) metres
-    (``foot_floor``: see :func:`cardboard_boards`)."""
+    (``foot_floor``, ``foot_rows``: see :func:`cardboard_boards`)."""
     cfg = depth_config or DepthConfig()
     return cardboard_depth(np.asarray(mask), np.asarray(ground_depth, np.float32),
                            cfg.cardboard_window, cam=cam, half_width=cfg.cardboard_half_width,
-                           offset=cfg.cardboard_offset, foot_floor=foot_floor)
+                           offset=cfg.cardboard_offset, foot_floor=foot_floor,
+                           foot_rows=foot_rows)
 
 
 def board_height(cardboard: np.ndarray, cam: Camera) -> np.ndarray:

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .box_feet import box_foot_rows
+from .box_feet import ViewFeet, box_feet
 from .calibration import Calibration, Camera
 from .clustering import (
     cluster_by_id,
@@ -238,17 +238,17 @@ class Detector:
     def estimate_depth(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
                        depths: Mapping[str, np.ndarray] | None = None,
                        boards: list[np.ndarray] | None = None,
-                       floors: list[dict[int, np.ndarray]] | None = None) -> list[np.ndarray]:
+                       feet: list[ViewFeet] | None = None) -> list[np.ndarray]:
         """Depth maps at processing resolution (metres), one per camera.
 
         boards: optional cardboard depth per camera made with the depth network's own
         cardboard settings (the second list of :meth:`board_pair`), handed to an
         :class:`~dchm.depth.OnnxDepth` so that it does not compute them again.
-        floors: optional feet from person boxes per camera (:meth:`foot_floors`); cardboard
+        feet: optional feet from person boxes per camera (:meth:`box_feet`); cardboard
         depth stands its boards on them.
         """
         share = boards is not None and isinstance(self.depth, OnnxDepth)
-        # floors with a network that builds its own boards: they get the floors too
+        # box feet with a network that builds its own boards: they get the feet too
         out = []
         for j, cam in enumerate(self.cameras):
             if depths is not None:
@@ -260,13 +260,13 @@ class Detector:
             if isinstance(self.depth, OracleDepth) and cam.name not in self.depth.depths:
                 raise FrameSetError(f"camera {cam.name!r}: oracle depth needs depths with the "
                                     "frame set")
-            if floors is not None and isinstance(self.depth, CardboardDepth):
+            if feet is not None and isinstance(self.depth, CardboardDepth):
                 d = view_cardboard(labels[j], self.ground_depth[j], cam, self.depth.config,
-                                   foot_floor=floors[j])
-            elif share or (floors is not None and isinstance(self.depth, OnnxDepth)):
+                                   foot_floor=feet[j].floor, foot_rows=feet[j].rows)
+            elif share or (feet is not None and isinstance(self.depth, OnnxDepth)):
                 board = boards[j] if share else view_cardboard(  # type: ignore[index]
                     labels[j], self.ground_depth[j], cam, self.depth.config,  # type: ignore[attr-defined]
-                    foot_floor=floors[j])  # type: ignore[index]
+                    foot_floor=feet[j].floor, foot_rows=feet[j].rows)  # type: ignore[index]
                 d = self.depth.estimate(images[cam.name], cam,  # type: ignore[call-arg]
                                         ground_depth=self.ground_depth[j], mask=labels[j],
                                         cardboard=board)
@@ -336,10 +336,14 @@ class Detector:
             return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)))
 
         t = time.perf_counter()
-        floors = self.foot_floors(small, labels) if own and depths is None else None
+        feet = None
+        if own and depths is None:
+            cut = self.box_feet(small, labels)
+            if cut is not None:
+                labels, feet = cut
         gate = depths is None and self.gated
-        boards, net_boards = self.board_pair(labels, floors) if gate else (None, None)
-        depth = self.estimate_depth(small, labels, depths, net_boards, floors)
+        boards, net_boards = self.board_pair(labels, feet) if gate else (None, None)
+        depth = self.estimate_depth(small, labels, depths, net_boards, feet)
         tm["depth"] = _ms(t)
 
         t = time.perf_counter()
@@ -393,11 +397,12 @@ class Detector:
             self.depth, (CardboardDepth, OracleDepth))
 
     def cardboards(self, labels: list[np.ndarray],
-                   floors: list[dict[int, np.ndarray]] | None = None) -> list[np.ndarray]:
+                   feet: list[ViewFeet] | None = None) -> list[np.ndarray]:
         """Cardboard depth per camera at processing resolution (``config.depth`` settings;
-        ``floors``: feet from person boxes per camera, :meth:`foot_floors`)."""
+        ``feet``: feet from person boxes per camera, :meth:`box_feet`)."""
         return [view_cardboard(lab, self.ground_depth[j], cam, self.config.depth,
-                               foot_floor=floors[j] if floors is not None else None)
+                               foot_floor=feet[j].floor if feet is not None else None,
+                               foot_rows=feet[j].rows if feet is not None else None)
                 for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
 
     @property
@@ -417,49 +422,53 @@ class Detector:
                 log.warning("box feet off: %s", exc)
         return self._person_boxes
 
-    def foot_floors(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray]
-                    ) -> list[dict[int, np.ndarray]] | None:
-        """Per camera, the feet person boxes give the blobs (label -> (W,) foot rows, -1 =
-        none; :func:`dchm.box_feet.box_foot_rows`), or ``None`` when :attr:`box_feet_on` is
-        false or there is no person detector. ``images`` at processing resolution."""
+    def box_feet(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray]
+                 ) -> tuple[list[np.ndarray], list[ViewFeet]] | None:
+        """Per camera, the labels with blobs cut per person box and the feet the boxes give
+        (:func:`dchm.box_feet.box_feet`), or ``None`` when :attr:`box_feet_on` is false or
+        there is no person detector. ``images`` and ``labels`` at processing resolution."""
         if not self.box_feet_on:
             return None
         det = self.person_box_detector()
         if det is None:
             return None
         bc = self.config.box_feet
-        out = []
+        out_labels, out_feet = [], []
         for lab, cam in zip(labels, self.cameras, strict=True):
             lab = np.asarray(lab)
             if not (lab > 0).any():
-                out.append({})
+                out_labels.append(lab)
+                out_feet.append(ViewFeet())
                 continue
             boxes, _ = det.detect(images[cam.name], score_threshold=bc.score_threshold)
-            out.append(box_foot_rows(lab, boxes, core=bc.core, contain=bc.contain,
-                                     top_margin=bc.top_margin,
-                                     bottom_margin=bc.bottom_margin, min_gap=bc.min_gap,
-                                     foot_shift=bc.foot_shift))
-        return out
+            new, vf = box_feet(lab, boxes, core=bc.core, contain=bc.contain,
+                               top_margin=bc.top_margin, bottom_margin=bc.bottom_margin,
+                               min_gap=bc.min_gap, foot_shift=bc.foot_shift,
+                               separation=bc.split_separation)
+            out_labels.append(new.astype(np.int32, copy=False))
+            out_feet.append(vf)
+        return out_labels, out_feet
 
     def board_pair(self, labels: list[np.ndarray],
-                   floors: list[dict[int, np.ndarray]] | None = None
+                   feet: list[ViewFeet] | None = None
                    ) -> tuple[list[np.ndarray], list[np.ndarray] | None]:
         """The gate's cardboard boards (:meth:`cardboards`) and, for an
         :class:`~dchm.depth.OnnxDepth` whose card differs from ``config.depth`` only in the
         board offset (or not at all), the network's boards from the same feet (one
         :func:`~dchm.depth.cardboard_boards` call per view); ``None`` for other providers,
-        which build their own. ``floors``: feet from person boxes per camera
-        (:meth:`foot_floors`), used by both."""
+        which build their own. ``feet``: feet from person boxes per camera
+        (:meth:`box_feet`), used by both."""
         dc = self.config.depth
         nc = self.depth.config if isinstance(self.depth, OnnxDepth) else None
         if nc is None or (nc.cardboard_window, nc.cardboard_half_width) != (
                 dc.cardboard_window, dc.cardboard_half_width):
-            return self.cardboards(labels, floors), None
+            return self.cardboards(labels, feet), None
         pairs = [cardboard_boards(np.asarray(lab), np.asarray(self.ground_depth[j], np.float32),
                                   dc.cardboard_window, cam=cam,
                                   half_width=dc.cardboard_half_width,
                                   offsets=(dc.cardboard_offset, nc.cardboard_offset),
-                                  foot_floor=floors[j] if floors is not None else None)
+                                  foot_floor=feet[j].floor if feet is not None else None,
+                                  foot_rows=feet[j].rows if feet is not None else None)
                  for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
         return [p[0] for p in pairs], [p[1] for p in pairs]
 

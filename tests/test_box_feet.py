@@ -90,3 +90,33 @@ def test_foot_shift_raises_the_feet_above_a_loose_box_bottom() -> None:
     shifted = box_foot_rows(lab, box, foot_shift=0.1)[4]     # 4 px above the bottom edge
     assert shifted.max() == 45
 
+
+
+def test_a_blob_of_two_people_is_cut_per_box_and_each_part_stands_on_its_own_feet() -> None:
+    from dchm.box_feet import box_feet, split_by_boxes
+
+    lab = np.zeros((H, W), np.int32)
+    lab[10:50, 10:24] = 3              # the front person, feet on row 49
+    lab[8:40, 24:38] = 3               # the person behind, feet hidden: one blob with the first
+    boxes = np.array([[9.0, 9.0, 25.0, 50.0], [23.0, 7.0, 39.0, 41.0]])
+    cut, rows = split_by_boxes(lab, boxes)
+    assert (lab[lab > 0] == 3).all()                  # the input is not changed
+    parts = sorted(np.unique(cut[cut > 0]).tolist())
+    assert parts == [3, 4]
+    assert (cut[20, 12:20] == 3).all() and (cut[20, 28:36] == 4).all()
+    assert rows[3][15] == 49 and rows[4][30] == 40
+    gd = _ground()
+    # a window as wide as a person, as the cardboard's is with a camera
+    whole = cardboard_depth(lab, gd, window=14)
+    new, feet = box_feet(lab, boxes)
+    d = cardboard_depth(new, gd, window=14, foot_floor=feet.floor, foot_rows=feet.rows)
+    # the person behind stood on the front person's feet (row 49); now on their own (row 40)
+    assert whole[20, 30] == pytest.approx(_edge_depth(49))
+    assert d[20, 30] == pytest.approx(_edge_depth(40))
+    assert d[20, 15] == pytest.approx(_edge_depth(49))
+    # boxes too close together (the same person twice) or one box: no cut
+    same = np.array([[9.0, 9.0, 25.0, 50.0], [11.0, 9.0, 27.0, 50.0]])
+    assert split_by_boxes(lab, same)[1] == {}
+    assert split_by_boxes(lab, boxes[:1])[1] == {}
+    off, _ = box_feet(lab, boxes, separation=0.0)
+    np.testing.assert_array_equal(off, lab)
