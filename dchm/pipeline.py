@@ -16,6 +16,9 @@ ground-truth masks of a synthetic scene); ``depths`` (when given) replace the de
 cardboard depth agrees better with the other views (``config.depth.consistency_gate``,
 :mod:`dchm.consistency`). Both are per camera name, at the calibration's image size or any size
 (resized by nearest neighbour).
+
+On noisy real footage (``config.box_feet``) person boxes first give back the feet a mask
+lost and cut blobs that hold several people (:mod:`dchm.box_feet`), before depth.
 """
 
 from __future__ import annotations
@@ -248,7 +251,6 @@ class Detector:
         depth stands its boards on them.
         """
         share = boards is not None and isinstance(self.depth, OnnxDepth)
-        # box feet with a network that builds its own boards: they get the feet too
         out = []
         for j, cam in enumerate(self.cameras):
             if depths is not None:
@@ -264,6 +266,7 @@ class Detector:
                 d = view_cardboard(labels[j], self.ground_depth[j], cam, self.depth.config,
                                    foot_floor=feet[j].floor, foot_rows=feet[j].rows)
             elif share or (feet is not None and isinstance(self.depth, OnnxDepth)):
+                # a network that builds its own boards gets them with the boxes' feet too
                 board = boards[j] if share else view_cardboard(  # type: ignore[index]
                     labels[j], self.ground_depth[j], cam, self.depth.config,  # type: ignore[attr-defined]
                     foot_floor=feet[j].floor, foot_rows=feet[j].rows)  # type: ignore[index]
