@@ -164,17 +164,16 @@ def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
     lab = np.asarray(labels)
     if lab.ndim != 2:
         raise ValueError(f"labels: expected (H, W), got shape {lab.shape}")
-    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    b = _valid_boxes(boxes)
     if not 0.0 < core <= 1.0:
         raise ValueError(f"core must be in (0, 1], got {core!r}")
     if not 0.0 <= contain <= 1.0:
         raise ValueError(f"contain must be in [0, 1], got {contain!r}")
     H, W = lab.shape
     out: dict[int, np.ndarray] = {}
-    for x1, y1, x2, y2 in b:
+    for box in b:
+        x1, y1, x2, y2 = box
         h, w = y2 - y1, x2 - x1
-        if not (h > 0 and w > 0 and np.isfinite([x1, y1, x2, y2]).all()):
-            continue
         c0 = int(np.clip(np.floor(x1 + 0.5 * (1.0 - core) * w), 0, W))
         c1 = int(np.clip(np.ceil(x2 - 0.5 * (1.0 - core) * w), 0, W))
         if c1 <= c0:
@@ -186,7 +185,7 @@ def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
         vals = strip[rows, cols]
         r_top = y1 - top_margin * h
         r_bot = y2 + bottom_margin * h
-        foot = _foot_row(np.array([x1, y1, x2, y2]), foot_shift, H)
+        foot = _foot_row(box, foot_shift, H)
         inside = (rows + 0.5 >= r_top) & (rows + 0.5 <= r_bot)
         for v in np.unique(vals):
             sel = vals == v

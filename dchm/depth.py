@@ -143,18 +143,17 @@ def cardboard_boards(labels: np.ndarray, ground_depth: np.ndarray, window: int =
     vals = labels[rows, cols].astype(np.int64, copy=False)
     top = int(vals.max())
     if top <= 1 << 20:  # label -> index by a lookup table (np.unique sorts every pixel)
-        lut = np.cumsum(np.bincount(vals, minlength=top + 1) > 0) - 1
-        inv = lut[vals]
-        nl = int(lut[-1]) + 1
+        held = np.bincount(vals, minlength=top + 1) > 0
+        inv = (np.cumsum(held) - 1)[vals]
+        uniq = np.flatnonzero(held)                    # label of each index, ascending
     else:
-        inv = np.unique(vals, return_inverse=True)[1].reshape(-1)
-        nl = int(inv.max()) + 1
+        uniq, inv = np.unique(vals, return_inverse=True)
+        inv = inv.reshape(-1)
+    nl = int(uniq.size)
     bottom = np.full((nl, W), -1, np.int64)
     np.maximum.at(bottom, (inv, cols), rows)
     present = bottom >= 0
     if foot_floor or foot_rows:
-        uniq = (np.flatnonzero(np.bincount(vals, minlength=top + 1)) if top <= 1 << 20
-                else np.unique(vals))                  # label of each index, ascending
         for given, exact in ((foot_floor, False), (foot_rows, True)):
             for key, fr in (given or {}).items():
                 i = int(np.searchsorted(uniq, int(key)))

@@ -264,12 +264,12 @@ class Detector:
                                     "frame set")
             if feet is not None and isinstance(self.depth, CardboardDepth):
                 d = view_cardboard(labels[j], self.ground_depth[j], cam, self.depth.config,
-                                   foot_floor=feet[j].floor, foot_rows=feet[j].rows)
+                                   **_foot_args(feet, j))
             elif share or (feet is not None and isinstance(self.depth, OnnxDepth)):
                 # a network that builds its own boards gets them with the boxes' feet too
                 board = boards[j] if share else view_cardboard(  # type: ignore[index]
                     labels[j], self.ground_depth[j], cam, self.depth.config,  # type: ignore[attr-defined]
-                    foot_floor=feet[j].floor, foot_rows=feet[j].rows)  # type: ignore[index]
+                    **_foot_args(feet, j))
                 d = self.depth.estimate(images[cam.name], cam,  # type: ignore[call-arg]
                                         ground_depth=self.ground_depth[j], mask=labels[j],
                                         cardboard=board)
@@ -404,8 +404,7 @@ class Detector:
         """Cardboard depth per camera at processing resolution (``config.depth`` settings;
         ``feet``: feet from person boxes per camera, :meth:`box_feet`)."""
         return [view_cardboard(lab, self.ground_depth[j], cam, self.config.depth,
-                               foot_floor=feet[j].floor if feet is not None else None,
-                               foot_rows=feet[j].rows if feet is not None else None)
+                               **_foot_args(feet, j))
                 for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
 
     @property
@@ -470,8 +469,7 @@ class Detector:
                                   dc.cardboard_window, cam=cam,
                                   half_width=dc.cardboard_half_width,
                                   offsets=(dc.cardboard_offset, nc.cardboard_offset),
-                                  foot_floor=feet[j].floor if feet is not None else None,
-                                  foot_rows=feet[j].rows if feet is not None else None)
+                                  **_foot_args(feet, j))
                  for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True))]
         return [p[0] for p in pairs], [p[1] for p in pairs]
 
@@ -555,6 +553,13 @@ class Detector:
             dets.append(Detection(float(centres[i, 0]), float(centres[i, 1]), float(conf[i]),
                                   views))
         return dets
+
+
+def _foot_args(feet: list[ViewFeet] | None, j: int) -> dict[str, dict[int, np.ndarray] | None]:
+    """The cardboard's ``foot_floor`` / ``foot_rows`` arguments for view ``j``."""
+    if feet is None:
+        return {"foot_floor": None, "foot_rows": None}
+    return {"foot_floor": feet[j].floor, "foot_rows": feet[j].rows}
 
 
 def _without_cut_bottom(labels: np.ndarray) -> np.ndarray:
