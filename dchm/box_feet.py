@@ -204,16 +204,16 @@ def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
 
 def box_feet(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6, contain: float = 0.9,
              top_margin: float = 0.1, bottom_margin: float = 0.05, min_gap: float = 0.1,
-             foot_shift: float = 0.0, separation: float = 0.5
+             foot_shift: float = 0.0, separation: float = 0.5, min_pixels: int = 10
              ) -> tuple[np.ndarray, ViewFeet]:
     """One view: blobs cut by :func:`split_by_boxes` (``separation`` 0 = no cutting), then
-    :func:`box_foot_rows` for the blobs that were not cut. Returns the (H, W) labels (a copy)
-    and their :class:`ViewFeet`."""
+    :func:`box_foot_rows` for the blobs that were not cut (``min_pixels``: see
+    :func:`split_by_boxes`). Returns the (H, W) labels (a copy) and their :class:`ViewFeet`."""
     kw = {"core": core, "contain": contain, "top_margin": top_margin,
           "bottom_margin": bottom_margin}
     if separation > 0:
         lab, rows = split_by_boxes(labels, boxes, separation=separation, foot_shift=foot_shift,
-                                   **kw)
+                                   min_pixels=min_pixels, **kw)
     else:
         lab, rows = np.asarray(labels).copy(), {}
     floor = box_foot_rows(lab, boxes, min_gap=min_gap, foot_shift=foot_shift, **kw)

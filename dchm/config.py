@@ -565,6 +565,9 @@ class BoxFeetConfig:
         this many (narrower) box widths apart is cut into one part per box, each standing on
         its own box's feet (:func:`dchm.box_feet.split_by_boxes`; 0 = never). 0.5: terrace-dev
         all frames 82.9 -> 85.0 (merged people 50 -> 24, ghosts 21 -> 11).
+    split_min_pixels: a blob takes part in a cut only for boxes whose core columns hold at
+        least this many of its pixels (pixels at processing resolution; a sliver that only
+        grazes a box is not that person).
     """
 
     mode: Literal["auto", "on", "off"] = "auto"
@@ -576,6 +579,7 @@ class BoxFeetConfig:
     min_gap: float = 0.2
     foot_shift: float = 0.03
     split_separation: float = 0.5
+    split_min_pixels: int = 10
 
     def __post_init__(self) -> None:
         _choice(self, "mode", ("auto", "on", "off"))
@@ -587,6 +591,7 @@ class BoxFeetConfig:
         _num(self, "min_gap", 0, 1)
         _num(self, "foot_shift", -0.5, 0.5)
         _num(self, "split_separation", 0, 10)
+        _num(self, "split_min_pixels", 1, integer=True)
 
 
 _SECTIONS: dict[str, type] = {

@@ -446,7 +446,8 @@ class Detector:
             new, vf = box_feet(lab, boxes, core=bc.core, contain=bc.contain,
                                top_margin=bc.top_margin, bottom_margin=bc.bottom_margin,
                                min_gap=bc.min_gap, foot_shift=bc.foot_shift,
-                               separation=bc.split_separation)
+                               separation=bc.split_separation,
+                               min_pixels=bc.split_min_pixels)
             out_labels.append(new.astype(np.int32, copy=False))
             out_feet.append(vf)
         return out_labels, out_feet
