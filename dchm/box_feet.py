@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["ViewFeet", "box_feet", "box_foot_rows", "split_by_boxes"]
+__all__ = ["ViewFeet", "box_feet", "box_foot_rows", "foot_args", "split_by_boxes"]
 
 
 @dataclass
@@ -47,6 +47,35 @@ class ViewFeet:
 
     floor: dict[int, np.ndarray] = field(default_factory=dict)
     rows: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def resized(self, shape_from: tuple[int, int], shape_to: tuple[int, int]) -> ViewFeet:
+        """The same feet for labels resized from ``shape_from`` (H, W) to ``shape_to`` the
+        way ``cv2.resize(labels, ..., interpolation=cv2.INTER_NEAREST)`` moves them: each
+        target column takes its source column's row, and a row becomes the lowest target row
+        that samples a source row at or above it (where a blob reaching down to that row
+        ends after the resize); -1 stays -1."""
+        (h0, w0), (h1, w1) = shape_from, shape_to
+        if (h0, w0) == (h1, w1):
+            return self
+        # the column of the source that INTER_NEAREST samples for each target column
+        src = np.minimum((np.arange(w1) * (w0 / w1)).astype(np.int64), w0 - 1)
+
+        def one(fr: np.ndarray) -> np.ndarray:
+            r = np.asarray(fr, np.int64).reshape(w0)[src]
+            # target row y samples source row floor(y * h0 / h1): the last one <= r
+            scaled = np.ceil((r + 1) * (h1 / h0)).astype(np.int64) - 1
+            return np.where(r >= 0, np.clip(scaled, 0, h1 - 1), -1)
+
+        return ViewFeet({k: one(v) for k, v in self.floor.items()},
+                        {k: one(v) for k, v in self.rows.items()})
+
+
+def foot_args(feet: ViewFeet | None) -> dict[str, dict[int, np.ndarray] | None]:
+    """The ``foot_floor`` / ``foot_rows`` arguments of :func:`dchm.depth.cardboard_boards`
+    (and :func:`~dchm.depth.view_cardboard`) for one view's feet (``None``: no feet)."""
+    if feet is None:
+        return {"foot_floor": None, "foot_rows": None}
+    return {"foot_floor": feet.floor, "foot_rows": feet.rows}
 
 
 def _holds(rows: np.ndarray, cols: np.ndarray, box: np.ndarray, core: float, contain: float,

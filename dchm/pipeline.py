@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .box_feet import ViewFeet, box_feet
+from .box_feet import ViewFeet, box_feet, foot_args
 from .calibration import Calibration, Camera
 from .clustering import (
     cluster_by_id,
@@ -108,12 +108,15 @@ class DetectionResult:
     """detections: best first. timings_ms: per stage (``resize, segment, depth,
     gate, backproject, filter, match, cluster, total``), milliseconds. gate_switched: masks
     whose depth the consistency gate replaced by the cardboard depth. masks: the label image per
-    view at processing resolution (what the detector segmented)."""
+    view at processing resolution (what the detector segmented). feet: per view, the feet that
+    person boxes gave ``masks`` (:class:`~dchm.box_feet.ViewFeet`, processing resolution;
+    empty where the box-feet stage did not run)."""
 
     detections: list[Detection]
     timings_ms: dict[str, float]
     masks: dict[str, np.ndarray] = field(default_factory=dict)
     gate_switched: int = 0
+    feet: dict[str, ViewFeet] = field(default_factory=dict)
 
     def positions(self) -> np.ndarray:
         """(K, 2) float64 detection positions, metres."""
@@ -390,7 +393,8 @@ class Detector:
         dets = self._cluster(g, ids, labels, cc)
         tm["cluster"] = _ms(t)
         tm["total"] = _ms(t_all)
-        return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)), switched)
+        return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)), switched,
+                               dict(zip(names, feet, strict=True)) if feet else {})
 
     @property
     def gated(self) -> bool:
@@ -558,9 +562,7 @@ class Detector:
 
 def _foot_args(feet: list[ViewFeet] | None, j: int) -> dict[str, dict[int, np.ndarray] | None]:
     """The cardboard's ``foot_floor`` / ``foot_rows`` arguments for view ``j``."""
-    if feet is None:
-        return {"foot_floor": None, "foot_rows": None}
-    return {"foot_floor": feet[j].floor, "foot_rows": feet[j].rows}
+    return foot_args(feet[j] if feet is not None else None)
 
 
 def _without_cut_bottom(labels: np.ndarray) -> np.ndarray:

@@ -120,3 +120,31 @@ def test_a_blob_of_two_people_is_cut_per_box_and_each_part_stands_on_its_own_fee
     assert split_by_boxes(lab, boxes[:1])[1] == {}
     off, _ = box_feet(lab, boxes, separation=0.0)
     np.testing.assert_array_equal(off, lab)
+
+
+def test_feet_follow_their_labels_through_a_nearest_neighbour_resize() -> None:
+    import cv2
+
+    from dchm.box_feet import ViewFeet
+
+    floor = np.full(W, -1, np.int64)
+    floor[20:30] = 49
+    rows = np.full(W, -1, np.int64)
+    rows[50:55] = 40
+    feet = ViewFeet({4: floor}, {7: rows})
+    assert feet.resized((H, W), (H, W)) is feet
+    for h, w in ((120, 160), (30, 40), (288, 360)):
+        got = feet.resized((H, W), (h, w))
+        # a picture with the foot rows marked, resized as the labels are
+        for key, fr, src in ((4, got.floor[4], floor), (7, got.rows[7], rows)):
+            marks = np.zeros((H, W), np.uint8)
+            cols = np.nonzero(src >= 0)[0]
+            for c in cols:
+                marks[: src[c] + 1, c] = 1     # a blob that reaches down to the foot row
+            big = cv2.resize(marks, (w, h), interpolation=cv2.INTER_NEAREST)
+            want = np.full(w, -1, np.int64)
+            for c in range(w):
+                r = np.nonzero(big[:, c])[0]
+                if r.size:
+                    want[c] = r.max()          # the blob's lowest row after the resize
+            assert np.array_equal(fr, want), (key, h, w)

@@ -110,6 +110,37 @@ def test_make_input_cardboard_channel_matches_dchm(look_at_camera):
     np.testing.assert_allclose(x[5], want_small, rtol=1e-6)
 
 
+def test_samples_and_predictions_stand_the_cardboard_channel_on_box_feet(look_at_camera):
+    """Training builds the cardboard channel as the detector does at run time: on the feet
+    person boxes give a blob whose legs were not segmented."""
+    from dchm.box_feet import ViewFeet
+    from dchm.depth import view_cardboard
+    from dchm.geometry import ground_depth_map
+    from training.finetune import predict_depth
+
+    cam = look_at_camera("C1", (0.0, -8.0, 2.5), (0.0, 2.0, 0.0))
+    gd = ground_depth_map(cam)
+    mask = np.zeros((90, 160), np.int32)
+    mask[30:50, 60:75] = 1                      # torso only: the legs (rows 50-69) are lost
+    img = np.zeros((90, 160, 3), np.uint8)
+    floor = np.full(160, -1, np.int64)
+    floor[60:75] = 69
+    feet = ViewFeet({1: floor})
+    ch = 3 + list(CARD.extra_channels).index("cardboard")
+    plain = make_sample(img, mask, gd, None, None, CARD, cam).x[ch]
+    footed = make_sample(img, mask, gd, None, None, CARD, cam, feet=feet).x[ch]
+    on = footed > 0
+    assert on.any() and (footed[on] < plain[on]).all()   # the feet are nearer than the hips
+    board = view_cardboard(mask, gd, cam, foot_floor=feet.floor)
+    np.testing.assert_allclose(footed[on].min() * CARD.depth_scale, board[mask > 0].min(),
+                               rtol=0.05)
+    torch.manual_seed(0)
+    net = DepthNet(CARD)
+    d0 = predict_depth(net, img, gd, mask, cam=cam)
+    d1 = predict_depth(net, img, gd, mask, cam=cam, feet=feet)
+    assert np.median(d1[mask > 0]) < 0.9 * np.median(d0[mask > 0])
+
+
 def test_make_input_board_height_channel(look_at_camera):
     from dchm.depth import BOARD_HEIGHT_SCALE, board_height, view_cardboard
     from dchm.geometry import ground_depth_map

@@ -184,7 +184,8 @@ def test_training_masks_are_the_detectors(scene):
     det = Detector(ds.calibration, segmenter=fit_segmenter(ds, frames), depth=CardboardDepth())
     for f in frames[:2]:
         want = det.detect(ds.load_frame(f).images).masks
-    labs, fgs = got[frames[1]]
+    labs, fgs, feet = got[frames[1]]
+    assert feet == {}  # clean synthetic footage: the box-feet stage stays off (auto)
     for n, lab in labs.items():
         cam = ds.calibration.camera(n)
         assert lab.shape == (cam.height, cam.width)

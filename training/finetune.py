@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dchm.box_feet import ViewFeet, foot_args
 from dchm.calibration import Camera
 from dchm.depth import refine_full_resolution, view_cardboard
 
@@ -62,15 +63,20 @@ def _nearest(a: np.ndarray, h: int, w: int) -> np.ndarray:
 
 def make_sample(image: np.ndarray, mask: np.ndarray, ground_depth: np.ndarray,
                 pseudo_depth: np.ndarray | None, valid: np.ndarray | None,
-                config: NetConfig, cam: Camera | None = None) -> Sample:
+                config: NetConfig, cam: Camera | None = None, *,
+                feet: ViewFeet | None = None) -> Sample:
     """Build a :class:`Sample` from full-resolution arrays.
 
     image: (H, W, 3) uint8 RGB; mask: (H, W) labels (training masks, never GT);
     ground_depth: (H, W) float32 m; pseudo_depth: (H, W) float32 m or None;
-    valid: (H, W) bool or None.
+    valid: (H, W) bool or None; feet: the person boxes' feet of ``mask``
+    (:class:`dchm.box_feet.ViewFeet`) for the cardboard channel, as the detector gives them.
     """
     h, w = config.input_height, config.input_width
-    x = make_input(image, ground_depth, mask, config, cam)
+    board = None
+    if feet is not None and cam is not None and "cardboard" in config.extra_channels:
+        board = view_cardboard(mask, ground_depth, cam, **foot_args(feet))
+    x = make_input(image, ground_depth, mask, config, cam, board)
     fg = _nearest((np.asarray(mask) > 0).astype(np.uint8), h, w) > 0
     # A ground target must be background at full resolution around it: erode the
     # background so that mask boundaries do not leak ground depth onto people.
@@ -196,11 +202,12 @@ def finetune(net: nn.Module, samples: Sequence[Sample], config: FinetuneConfig, 
 
 @torch.no_grad()
 def predict_depth(net: nn.Module, image: np.ndarray, ground_depth: np.ndarray,
-                  mask: np.ndarray, *, device: str = "cpu", cam: Camera | None = None
-                  ) -> np.ndarray:
+                  mask: np.ndarray, *, device: str = "cpu", cam: Camera | None = None,
+                  feet: ViewFeet | None = None) -> np.ndarray:
     """Full-resolution metric depth from the torch network.
 
-    image: (H, W, 3) uint8; ground_depth: (H, W) float32 m; mask: (H, W) labels.
+    image: (H, W, 3) uint8; ground_depth: (H, W) float32 m; mask: (H, W) labels; feet: the
+    person boxes' feet of ``mask`` for the cardboard channel (as the detector gives them).
     Returns (H, W) float32 z-depth, metres: with the cardboard channel, the network's
     correction carried onto the full-resolution cardboard
     (:func:`dchm.depth.refine_full_resolution`, as at inference), else the bilinearly
@@ -212,7 +219,7 @@ def predict_depth(net: nn.Module, image: np.ndarray, ground_depth: np.ndarray,
     if "cardboard" in cfg.extra_channels:
         if cam is None:
             raise ValueError("predict_depth: the 'cardboard' channel needs the view's camera")
-        board = view_cardboard(mask, ground_depth, cam)
+        board = view_cardboard(mask, ground_depth, cam, **foot_args(feet))
     x = make_input(image, ground_depth, mask, cfg, cam, board)
     d = net(torch.from_numpy(x)[None].to(device))[0, 0].float().cpu().numpy() * cfg.depth_scale
     if board is not None:  # the same full-resolution composition as dchm.depth.OnnxDepth

@@ -65,6 +65,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dchm.box_feet import ViewFeet, foot_args
 from dchm.calibration import Calibration
 from dchm.geometry import backproject, ground_depth_map
 
@@ -169,16 +170,21 @@ def training_masks(seg, images: Mapping[str, np.ndarray]  # type: ignore[no-unty
 
 def detector_masks(ds, stream: Sequence[int], keep: Sequence[int],  # type: ignore[no-untyped-def]
                    seg, *, progress: bool = False
-                   ) -> dict[int, tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]:
+                   ) -> dict[int, tuple[dict[str, np.ndarray], dict[str, np.ndarray],
+                                        dict[str, ViewFeet]]]:
     """The service's masks of the frames ``keep``: every frame of ``stream`` (in order, as
     the service sees footage) goes through :class:`dchm.pipeline.Detector` with the
     service's ``DetectorConfig()`` and the segmenter ``seg``, so the masks are the
     detector's own (its background model, learning as it goes where it does, and whatever
-    it drops as not a person); depth is cardboard (masks do not depend on it).
+    it drops as not a person, the cuts its person boxes make); depth is cardboard (masks do
+    not depend on it).
 
     Returns frame -> (name -> (H, W) int32 labels, name -> (H, W) bool foreground before
-    morphology), at the calibration's resolution (nearest-neighbour from the detector's
-    processing resolution).
+    morphology, name -> the feet the detector's person boxes gave those labels, where its
+    box-feet stage ran), at the calibration's resolution (nearest-neighbour from the
+    detector's processing resolution). The feet go wherever training builds cardboard depth
+    (the network's input channel, the gates, the agreement scores), as the detector feeds
+    them to the network at run time.
     """
     import cv2
     from tqdm.auto import tqdm
@@ -188,36 +194,42 @@ def detector_masks(ds, stream: Sequence[int], keep: Sequence[int],  # type: igno
 
     det = Detector(ds.calibration, segmenter=seg, depth=CardboardDepth())
     want = set(keep)
-    out: dict[int, tuple[dict[str, np.ndarray], dict[str, np.ndarray]]] = {}
+    out: dict[int, tuple[dict[str, np.ndarray], dict[str, np.ndarray],
+                         dict[str, ViewFeet]]] = {}
     for f in tqdm(sorted(stream), desc="segment (detector)", disable=not progress,
                   leave=False):
         images = ds.load_frame(f).images
         res = det.detect(images)
         if f not in want:
             continue
-        labs, fgs = {}, {}
+        labs, fgs, feet = {}, {}, {}
         for n, img in images.items():
             h, w = img.shape[:2]
             lab = np.asarray(res.masks[n], np.int32)
+            if n in res.feet:
+                feet[n] = res.feet[n].resized(lab.shape, (h, w))
             if lab.shape != (h, w):
                 lab = cv2.resize(lab, (w, h), interpolation=cv2.INTER_NEAREST)
             labs[n] = lab
             fg = np.asarray(seg.foreground(img, n), bool)
             fgs[n] = fg | (lab > 0)
-        out[f] = (labs, fgs)
+        out[f] = (labs, fgs, feet)
     return out
 
 
 def network_depths(net, images: Mapping[str, np.ndarray],  # type: ignore[no-untyped-def]
                    masks: Mapping[str, np.ndarray], ground: Mapping[str, np.ndarray],
                    calibration: Calibration, *, device: str = "cpu",
-                   gate_margin: float | None = None) -> tuple[dict[str, np.ndarray], int]:
+                   gate_margin: float | None = None,
+                   feet: Mapping[str, ViewFeet] | None = None
+                   ) -> tuple[dict[str, np.ndarray], int]:
     """The torch network's full-resolution depth of every view of one frame.
 
     images: name -> (H, W, 3) uint8; masks: name -> (H, W) training labels; ground: name ->
     (H, W) ground depth, metres. With ``gate_margin``, each mask keeps the network's depth
     unless the cardboard depth agrees better with the other views' masks
-    (:func:`dchm.consistency.select_consistent_depth`, as the detector does).
+    (:func:`dchm.consistency.select_consistent_depth`, as the detector does). feet: name ->
+    the person boxes' feet of ``masks`` (:func:`detector_masks`), for every cardboard board.
     Returns (name -> (H, W) float32 metres, masks switched to cardboard).
     """
     from dchm.consistency import select_consistent_depth
@@ -225,13 +237,14 @@ def network_depths(net, images: Mapping[str, np.ndarray],  # type: ignore[no-unt
 
     names = list(images)
     cams = [calibration.camera(n) for n in names]
-    out = {n: predict_depth(net, images[n], ground[n], masks[n], device=device, cam=c)
+    out = {n: predict_depth(net, images[n], ground[n], masks[n], device=device, cam=c,
+                            feet=(feet or {}).get(n))
            for n, c in zip(names, cams, strict=True)}
     if gate_margin is None:
         return out, 0
     labs = [np.asarray(masks[n]) for n in names]
-    boards = [view_cardboard(lab, ground[n], c) for lab, n, c in zip(labs, names, cams,
-                                                                    strict=True)]
+    boards = [view_cardboard(lab, ground[n], c, **foot_args((feet or {}).get(n)))
+              for lab, n, c in zip(labs, names, cams, strict=True)]
     gated, st = select_consistent_depth(labs, [out[n] for n in names], boards, cams,
                                         margin=gate_margin)
     return dict(zip(names, gated, strict=True)), st.switched
@@ -356,6 +369,7 @@ class _Site:
     gt_depths: dict[int, dict[str, np.ndarray] | None]
     base_masks: dict[int, dict[str, np.ndarray]]
     fgs: dict[int, dict[str, np.ndarray]]
+    feet: dict[int, dict[str, ViewFeet]] = field(default_factory=dict)
 
 
 def auto_input_size(calibration: Calibration, net: NetConfig) -> tuple[int, int]:
@@ -403,7 +417,7 @@ def _open_site(dataset_dir: str | Path, config: TrainConfig,
         fs = ds.load_frame(f)
         site.images[f] = fs.images
         site.gt_depths[f] = fs.depths
-        site.base_masks[f], site.fgs[f] = found[f]
+        site.base_masks[f], site.fgs[f], site.feet[f] = found[f]
     return site
 
 
@@ -448,7 +462,8 @@ def _pseudo_depth_step(k: int, net: torch.nn.Module, site: _Site,
         init = None
         if k >= 2 or config.init_from_network_first_loop:
             init, sw = network_depths(net, site.images[f], masks[f], site.ground, site.calib,
-                                      device=dev, gate_margin=config.seed_gate_margin)
+                                      device=dev, gate_margin=config.seed_gate_margin,
+                                      feet=site.feet.get(f))
             seed_switched += sw
         pd = frame_pseudo_depth(site.images[f], masks[f], site.calib, gs_cfg, config.filter,
                                 init_depth=init, device=dev,
@@ -464,7 +479,8 @@ def _pseudo_depth_step(k: int, net: torch.nn.Module, site: _Site,
         if config.filter.agreement_filter:
             valids, dropped = agreement_filter(masks[f], {n: p.depth for n, p in
                                                           pd.views.items()},
-                                               valids, site.ground, site.calib)
+                                               valids, site.ground, site.calib,
+                                               feet=site.feet.get(f))
             n_dropped += dropped
         for n, img in site.images[f].items():
             p = pd.views[n]
@@ -479,7 +495,8 @@ def _pseudo_depth_step(k: int, net: torch.nn.Module, site: _Site,
                     abs_rel_sum += float((np.abs(p.depth[m] - gd[m]) / gd[m]).sum())
                     abs_rel_n += int(m.sum())
             samples.append(make_sample(img, masks[f][n], site.ground[n], p.depth, valid,
-                                       config.net, site.calib.camera(n)))
+                                       config.net, site.calib.camera(n),
+                                       feet=site.feet.get(f, {}).get(n)))
     g = np.asarray(gaussians, float).reshape(-1, 2)
     return samples, {
         "valid_fraction": n_valid / n_fg if n_fg else 0.0,
@@ -525,8 +542,10 @@ def _compensation_step(k: int, net: torch.nn.Module, site: _Site,
     for f in tqdm(site.train_frames, desc=f"loop {k}: compensation", disable=not progress,
                   leave=False):
         depths, _ = network_depths(net, site.images[f], masks[f], site.ground, site.calib,
-                                   device=dev, gate_margin=config.seed_gate_margin)
-        a_net, a_board = depth_agreement(site.base_masks[f], depths, site.ground, site.calib)
+                                   device=dev, gate_margin=config.seed_gate_margin,
+                                   feet=site.feet.get(f))
+        a_net, a_board = depth_agreement(site.base_masks[f], depths, site.ground, site.calib,
+                                         feet=site.feet.get(f))
         agree_net += a_net
         agree_board += a_board
         if config.compensation:
@@ -543,7 +562,8 @@ def _compensation_step(k: int, net: torch.nn.Module, site: _Site,
 
 def agreement_filter(masks: Mapping[str, np.ndarray], depths: Mapping[str, np.ndarray],
                      valid: Mapping[str, np.ndarray], ground: Mapping[str, np.ndarray],
-                     calibration: Calibration, *, stride: int = 2
+                     calibration: Calibration, *, stride: int = 2,
+                     feet: Mapping[str, ViewFeet] | None = None
                      ) -> tuple[dict[str, np.ndarray], int]:
     """Drop a mask's valid pseudo-depth where cardboard depth agrees better across views.
 
@@ -551,7 +571,8 @@ def agreement_filter(masks: Mapping[str, np.ndarray], depths: Mapping[str, np.nd
     -> (H, W) bool; ground: name -> (H, W) ground depth. Per view and mask, the valid pixels
     are lifted with the pseudo-depth and with cardboard depth
     (:func:`dchm.consistency.instance_agreement` against the other views' masks); when the
-    pseudo-depth's agreement is lower, that mask's pixels become invalid.
+    pseudo-depth's agreement is lower, that mask's pixels become invalid. feet: name -> the
+    person boxes' feet of ``masks`` (:func:`detector_masks`) for the cardboard boards.
     Returns (name -> (H, W) bool, pixels dropped).
     """
     from dchm.consistency import instance_agreement
@@ -566,7 +587,7 @@ def agreement_filter(masks: Mapping[str, np.ndarray], depths: Mapping[str, np.nd
         ok = np.asarray(valid[n], bool).copy()
         lab_v = np.where(ok, labs[j], 0)
         if lab_v.any():
-            board = view_cardboard(labs[j], ground[n], cams[j])
+            board = view_cardboard(labs[j], ground[n], cams[j], **foot_args((feet or {}).get(n)))
             a_pd = instance_agreement(lab_v, np.asarray(depths[n]), j, cams, labs, stride=stride)
             a_cb = instance_agreement(lab_v, board, j, cams, labs, stride=stride)
             worse = [i for i, v in a_pd.items()
@@ -581,14 +602,16 @@ def agreement_filter(masks: Mapping[str, np.ndarray], depths: Mapping[str, np.nd
 
 def depth_agreement(masks: Mapping[str, np.ndarray], depths: Mapping[str, np.ndarray],
                     ground: Mapping[str, np.ndarray], calibration: Calibration, *,
-                    stride: int = 2) -> tuple[list[float], list[float]]:
+                    stride: int = 2, feet: Mapping[str, ViewFeet] | None = None
+                    ) -> tuple[list[float], list[float]]:
     """Label-free cross-view agreement of one frame's depth, against cardboard depth.
 
     masks: name -> (H, W) segmenter labels; depths: name -> (H, W) metres (the network);
     ground: name -> (H, W) ground depth. Per mask that another view sees, the fraction of its
     back-projected points that land on the other views' foreground
     (:func:`dchm.consistency.instance_agreement`), under ``depths`` and under cardboard
-    depth. Returns (network scores, cardboard scores), the same masks in both.
+    depth (standing on ``feet``, name -> the person boxes' feet of ``masks``, where given).
+    Returns (network scores, cardboard scores), the same masks in both.
     """
     from dchm.consistency import instance_agreement
     from dchm.depth import view_cardboard
@@ -601,7 +624,7 @@ def depth_agreement(masks: Mapping[str, np.ndarray], depths: Mapping[str, np.nda
     for j, (n, lab) in enumerate(zip(names, labs, strict=True)):
         if not lab.any():
             continue
-        board = view_cardboard(lab, ground[n], cams[j])
+        board = view_cardboard(lab, ground[n], cams[j], **foot_args((feet or {}).get(n)))
         a_n = instance_agreement(lab, depths[n], j, cams, labs, stride=stride)
         a_b = instance_agreement(lab, board, j, cams, labs, stride=stride)
         for i, v in a_n.items():
