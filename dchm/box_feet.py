@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["ViewFeet", "box_feet", "box_foot_rows", "foot_args", "split_by_boxes"]
+__all__ = ["ViewFeet", "box_feet", "box_foot_rows", "boxed_labels", "foot_args",
+           "split_by_boxes"]
 
 
 @dataclass
@@ -43,10 +44,13 @@ class ViewFeet:
     floor: label -> (W,) int64 rows a label's foot lies at least as low as (-1 = no word).
     rows: label -> (W,) int64 rows a label's foot lies at exactly (-1 = no word): the parts
         of blobs :func:`split_by_boxes` cut, each standing on its own box.
+    boxed: the labels a person box holds (:func:`boxed_labels`): a person detector saw a
+        person there, whatever the feet.
     """
 
     floor: dict[int, np.ndarray] = field(default_factory=dict)
     rows: dict[int, np.ndarray] = field(default_factory=dict)
+    boxed: frozenset[int] = frozenset()
 
     def resized(self, shape_from: tuple[int, int], shape_to: tuple[int, int]) -> ViewFeet:
         """The same feet for labels resized from ``shape_from`` (H, W) to ``shape_to`` the
@@ -67,7 +71,7 @@ class ViewFeet:
             return np.where(r >= 0, np.clip(scaled, 0, h1 - 1), -1)
 
         return ViewFeet({k: one(v) for k, v in self.floor.items()},
-                        {k: one(v) for k, v in self.rows.items()})
+                        {k: one(v) for k, v in self.rows.items()}, self.boxed)
 
 
 def foot_args(feet: ViewFeet | None) -> dict[str, dict[int, np.ndarray] | None]:
@@ -231,13 +235,39 @@ def box_foot_rows(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
     return out
 
 
+def boxed_labels(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
+                 contain: float = 0.9, top_margin: float = 0.1, bottom_margin: float = 0.05,
+                 min_pixels: int = 10) -> frozenset[int]:
+    """The labels that hold a person box: at least ``min_pixels`` of the label's pixels lie in
+    the box's core columns and ``contain`` of those within its rows (the test
+    :func:`split_by_boxes` cuts by). labels: (H, W) int, 0 = background; boxes: (B, 4)
+    ``x1, y1, x2, y2`` pixel edges."""
+    lab = np.asarray(labels)
+    if lab.ndim != 2:
+        raise ValueError(f"labels: expected (H, W), got shape {lab.shape}")
+    b = _valid_boxes(boxes)
+    if len(b) == 0 or not (lab > 0).any():
+        return frozenset()
+    rr, cc = np.nonzero(lab > 0)
+    vv = lab[rr, cc]
+    out = set()
+    for v in np.unique(vv):
+        sel = vv == v
+        ys, xs = rr[sel], cc[sel]
+        if any(_holds(ys, xs, box, core, contain, top_margin, bottom_margin, min_pixels)
+               for box in b):
+            out.add(int(v))
+    return frozenset(out)
+
+
 def box_feet(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6, contain: float = 0.9,
              top_margin: float = 0.1, bottom_margin: float = 0.05, min_gap: float = 0.1,
              foot_shift: float = 0.0, separation: float = 0.5, min_pixels: int = 10
              ) -> tuple[np.ndarray, ViewFeet]:
     """One view: blobs cut by :func:`split_by_boxes` (``separation`` 0 = no cutting), then
     :func:`box_foot_rows` for the blobs that were not cut (``min_pixels``: see
-    :func:`split_by_boxes`). Returns the (H, W) labels (a copy) and their :class:`ViewFeet`."""
+    :func:`split_by_boxes`), and the labels a box holds (:func:`boxed_labels`). Returns the
+    (H, W) labels (a copy) and their :class:`ViewFeet`."""
     kw = {"core": core, "contain": contain, "top_margin": top_margin,
           "bottom_margin": bottom_margin}
     if separation > 0:
@@ -248,4 +278,5 @@ def box_feet(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6, contai
     floor = box_foot_rows(lab, boxes, min_gap=min_gap, foot_shift=foot_shift, **kw)
     for k in rows:
         floor.pop(k, None)
-    return lab, ViewFeet(floor, rows)
+    boxed = boxed_labels(lab, boxes, min_pixels=min_pixels, **kw)
+    return lab, ViewFeet(floor, rows, boxed)

@@ -21,6 +21,8 @@ __all__ = [
     "cluster_by_id",
     "split_by_masks",
     "cluster_view_counts",
+    "dominant_masks",
+    "cluster_masks",
     "expected_points",
     "cluster_confidence",
     "ground_nms",
@@ -185,6 +187,45 @@ def cluster_view_counts(clusters: Sequence[Cluster], point_views: np.ndarray,
         return np.zeros((0, n_views), np.int64)
     return np.stack([np.bincount(point_views[c.members], minlength=n_views)[:n_views]
                      for c in clusters])
+
+
+def dominant_masks(clusters: Sequence[Cluster], point_views: np.ndarray,
+                   point_labels: np.ndarray, n_views: int,
+                   counts: np.ndarray | None = None) -> np.ndarray:
+    """(K, 2) int64 ``(view, label)`` of the mask that gave each cluster most of its points,
+    in the view that gave the most (-1, -1 for a cluster without points).
+
+    point_views, point_labels: (N,) source view and mask label of every point; counts: the
+    clusters' :func:`cluster_view_counts`, when already computed.
+    """
+    out = np.full((len(clusters), 2), -1, np.int64)
+    if not clusters:
+        return out
+    if counts is None:
+        counts = cluster_view_counts(clusters, point_views, n_views)
+    for i, c in enumerate(clusters):
+        v = int(np.argmax(counts[i]))
+        if counts[i, v] == 0:
+            continue
+        lab = point_labels[c.members][point_views[c.members] == v]
+        vals, n = np.unique(lab, return_counts=True)
+        out[i] = (v, int(vals[np.argmax(n)]))
+    return out
+
+
+def cluster_masks(clusters: Sequence[Cluster], point_views: np.ndarray,
+                  point_labels: np.ndarray, min_points: int) -> list[set[tuple[int, int]]]:
+    """Per cluster, the ``(view, label)`` masks that gave it at least ``min_points`` points."""
+    out = []
+    for c in clusters:
+        keys = np.stack([point_views[c.members], point_labels[c.members]], axis=1)
+        if keys.size == 0:
+            out.append(set())
+            continue
+        vals, n = np.unique(keys, axis=0, return_counts=True)
+        out.append({(int(v), int(lab)) for (v, lab), k in zip(vals, n, strict=True)
+                    if k >= min_points})
+    return out
 
 
 def cluster_confidence(clusters: Sequence[Cluster], point_views: np.ndarray,

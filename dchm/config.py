@@ -568,6 +568,17 @@ class BoxFeetConfig:
     split_min_pixels: a blob takes part in a cut only for boxes whose core columns hold at
         least this many of its pixels (pixels at processing resolution; a sliver that only
         grazes a box is not that person).
+    boxed_confidence: the confidence a detection with the points of one view only needs
+        when a person box holds the mask that gave them (:func:`dchm.clustering.cluster_boxed`;
+        instead of ``clustering.min_confidence``, or ``noisy.min_confidence`` on noisy
+        footage; a value at or above that changes nothing). The person detector is
+        evidence of its own that false foreground lacks: a person whom the other views
+        lose behind others is one view's points, and so is a ghost. Not for a mask that
+        already gave a passing cluster points, or that a passing cluster stands on in that
+        view (the same person placed twice). 0.1 (the clean footage's one-view bar):
+        terrace-dev all frames 85.0 -> 85.9 (misses 85 -> 65, ghosts 11 -> 14, duplicates
+        9 -> 10), test split 80.5 -> 81.8; 0.15: 85.8; without the two mask rules 85.6
+        (duplicates 17); MultiviewX and the synthetic scene unchanged (no boxes there).
     """
 
     mode: Literal["auto", "on", "off"] = "auto"
@@ -580,6 +591,7 @@ class BoxFeetConfig:
     foot_shift: float = 0.03
     split_separation: float = 0.5
     split_min_pixels: int = 10
+    boxed_confidence: float = 0.1
 
     def __post_init__(self) -> None:
         _choice(self, "mode", ("auto", "on", "off"))
@@ -592,6 +604,7 @@ class BoxFeetConfig:
         _num(self, "foot_shift", -0.5, 0.5)
         _num(self, "split_separation", 0, 10)
         _num(self, "split_min_pixels", 1, integer=True)
+        _num(self, "boxed_confidence", 0)
 
 
 _SECTIONS: dict[str, type] = {

@@ -36,8 +36,10 @@ from .calibration import Calibration, Camera
 from .clustering import (
     cluster_by_id,
     cluster_confidence,
+    cluster_masks,
     cluster_view_counts,
     crop_to_area,
+    dominant_masks,
     ground_nms,
     split_by_masks,
 )
@@ -390,7 +392,7 @@ class Detector:
         tm["match"] = _ms(t)
 
         t = time.perf_counter()
-        dets = self._cluster(g, ids, labels, cc)
+        dets = self._cluster(g, ids, labels, cc, feet)
         tm["cluster"] = _ms(t)
         tm["total"] = _ms(t_all)
         return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)), switched,
@@ -515,7 +517,8 @@ class Detector:
                                     nms_radius=nc.nms_radius))
 
     def _cluster(self, g: Gaussians, ids: np.ndarray, labels: list[np.ndarray],
-                 cc: ClusteringConfig | None = None) -> list[Detection]:
+                 cc: ClusteringConfig | None = None,
+                 feet: list[ViewFeet] | None = None) -> list[Detection]:
         cc = cc or self.config.clustering
         xy = g.means[:, :2]
         clusters = split_by_masks(cluster_by_id(xy, ids, cc), xy, g.view, g.label,
@@ -530,6 +533,9 @@ class Detector:
         multiview = (counts >= cc.min_samples).sum(axis=1) >= 2
         ok = conf >= np.where(multiview, min(cc.multiview_confidence, cc.min_confidence),
                               cc.min_confidence)
+        if feet is not None:
+            ok |= self._boxed_singles(clusters, g, conf, counts, ok, ~multiview, feet,
+                                      cc.min_samples, labels)
         ok &= crop_to_area(centres, self.calibration.ground, cc.ground_margin)
         pc = self.config.plausibility
         if pc.view_support and ok.any():
@@ -559,6 +565,39 @@ class Detector:
                                   views))
         return dets
 
+
+    def _boxed_singles(self, clusters: list, g: Gaussians, conf: np.ndarray,
+                       counts: np.ndarray, passed: np.ndarray, single: np.ndarray,
+                       feet: list[ViewFeet], min_points: int, labels: list[np.ndarray]
+                       ) -> np.ndarray:
+        """(K,) bool: the clusters with one view's points (``single``) that a person box
+        vouches for at ``config.box_feet.boxed_confidence``: a box holds the mask that gave
+        most of their points, and no cluster that passes on its own (``passed``) has
+        ``min_points`` points of that mask or stands on it in that view (one mask is one
+        person: a second cluster from it is the same person placed twice)."""
+        bc = self.config.box_feet.boxed_confidence
+        out = np.zeros(len(clusters), bool)
+        cand = single & ~passed & (conf >= bc)
+        if not cand.any():
+            return out
+        dom = dominant_masks(clusters, g.view, g.label, len(self.cameras), counts)
+        taken: set[tuple[int, int]] = set()
+        for keys, on in zip(cluster_masks(clusters, g.view, g.label, min_points), passed,
+                            strict=True):
+            if on:
+                taken |= keys
+        centres = np.stack([c.centre for c in clusters])[passed]
+        for i in np.nonzero(cand)[0]:
+            v, lab = int(dom[i, 0]), int(dom[i, 1])
+            if v < 0 or lab not in feet[v].boxed or (v, lab) in taken:
+                continue
+            if len(centres):  # a person the other views placed stands on this mask
+                _, on = view_support(centres, [self.cameras[v]], [labels[v] == lab],
+                                     dilation=0)
+                if on.any():
+                    continue
+            out[i] = True
+        return out
 
 def _foot_args(feet: list[ViewFeet] | None, j: int) -> dict[str, dict[int, np.ndarray] | None]:
     """The cardboard's ``foot_floor`` / ``foot_rows`` arguments for view ``j``."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dchm.box_feet import box_foot_rows
+from dchm.box_feet import box_feet, box_foot_rows, boxed_labels
 from dchm.depth import cardboard_boards, cardboard_depth
 
 H, W = 60, 80
@@ -148,3 +148,18 @@ def test_feet_follow_their_labels_through_a_nearest_neighbour_resize() -> None:
                 if r.size:
                     want[c] = r.max()          # the blob's lowest row after the resize
             assert np.array_equal(fr, want), (key, h, w)
+
+
+def test_boxed_labels_are_the_blobs_a_box_holds() -> None:
+    lab = np.zeros((H, W), np.int32)
+    lab[12:30, 20:30] = 4              # inside the box
+    lab[5:55, 50:60] = 6               # a tall blob: the box at its side does not hold it
+    lab[40:45, 70:75] = 9              # no box near
+    boxes = np.array([[18.0, 11.0, 32.0, 50.0], [48.0, 20.0, 62.0, 40.0]])
+    assert boxed_labels(lab, boxes) == frozenset({4})
+    assert boxed_labels(lab, np.zeros((0, 4))) == frozenset()
+    assert boxed_labels(np.zeros((H, W), np.int32), boxes) == frozenset()
+    _, feet = box_feet(lab, boxes)
+    assert feet.boxed == frozenset({4})
+    with pytest.raises(ValueError, match="labels"):
+        boxed_labels(lab[0], boxes)

@@ -11,8 +11,10 @@ from dchm.clustering import (
     Cluster,
     cluster_by_id,
     cluster_confidence,
+    cluster_masks,
     crop_to_area,
     dbscan_ground,
+    dominant_masks,
     expected_points,
     ground_nms,
     split_by_masks,
@@ -146,3 +148,17 @@ def test_foot_points_of_two_views_cluster_to_the_person() -> None:
     centre, conf, views = groups[0]
     assert np.hypot(*(centre - [2.0, 3.0])) < 0.35
     assert conf == 2.0 and views == [0, 1]
+
+
+def test_dominant_and_contributing_masks_of_clusters() -> None:
+    # points: view 0 label 3 (5), view 0 label 4 (2), view 1 label 7 (4); one empty cluster
+    views = np.array([0] * 7 + [1] * 4)
+    labels = np.array([3, 3, 3, 3, 3, 4, 4, 7, 7, 7, 7])
+    a = Cluster(np.zeros(2), np.arange(11), 1)
+    b = Cluster(np.zeros(2), np.array([5, 6, 7]), 2)
+    empty = Cluster(np.zeros(2), np.zeros(0, np.int64), 3)
+    dom = dominant_masks([a, b, empty], views, labels, 2)
+    assert dom.tolist() == [[0, 3], [0, 4], [-1, -1]]
+    assert cluster_masks([a, b, empty], views, labels, 4) == [{(0, 3), (1, 7)}, set(), set()]
+    assert cluster_masks([b], views, labels, 1) == [{(0, 4), (1, 7)}]
+    assert dominant_masks([], views, labels, 2).shape == (0, 2)

@@ -204,3 +204,33 @@ def test_box_feet_put_a_person_whose_legs_fade_back_on_their_feet() -> None:
         err[mode] = np.inf if d is None else float(np.hypot(d.x - 2.0, d.y - 3.0))
     assert err["on"] < 0.35 < err["off"]
     assert err["auto"] == err["off"]       # clean footage: auto leaves the masks' feet
+
+
+def test_a_person_box_vouches_for_a_person_only_one_view_sees() -> None:
+    # C2 does not see the person (painted over); C1's points alone make a cluster below
+    # the one-view confidence (0.9 here), which a person box holding C1's mask lowers to
+    # box_feet.boxed_confidence; a box elsewhere, or none, does not
+    calib = _calibration()
+    images, masks, _ = _frame(calib)
+    images["C2"][:] = 90
+    rows, cols = np.nonzero(masks["C1"])
+    on_person = np.array([[cols.min(), rows.min(), cols.max() + 1, rows.max() + 1]], np.float32)
+    elsewhere = on_person + np.array([[40, 0, 40, 0]], np.float32)
+    bgs = {n: np.full((H, W, 3), 90, np.uint8) for n in calib.names}
+    found = {}
+    for name, c1_boxes, boxed_conf in (("box", on_person, 0.1), ("box elsewhere", elsewhere, 0.1),
+                                       ("no box", np.zeros((0, 4), np.float32), 0.1),
+                                       ("box, same bar", on_person, 0.9)):
+        cfg = DetectorConfig.from_dict({
+            "fusion": {"stride": 1, "max_rejections": 1}, "noisy": {"mode": "off"},
+            "clustering": {"min_confidence": 0.9},
+            "box_feet": {"mode": "on", "boxed_confidence": boxed_conf}})
+        det = Detector(calib, cfg, segmenter=BackgroundSegmenter(cfg.segmentation).fit(bgs),
+                       depth=CardboardDepth(cfg.depth),
+                       person_boxes=_FixedBoxes([c1_boxes, np.zeros((0, 4), np.float32)]))  # type: ignore[arg-type]
+        res = det.detect(images)
+        assert res.feet["C1"].boxed == (frozenset({1}) if c1_boxes is on_person else frozenset())
+        found[name] = [(round(d.x, 1), round(d.y, 1), d.views) for d in res.detections]
+    assert len(found["box"]) == 1 and found["box"][0][2] == ["C1"]
+    assert np.hypot(found["box"][0][0] - 2.0, found["box"][0][1] - 3.0) < 0.5
+    assert found["box elsewhere"] == found["no box"] == found["box, same bar"] == []
