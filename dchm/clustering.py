@@ -103,13 +103,17 @@ def cluster_by_id(xy: np.ndarray, ids: np.ndarray, config: ClusteringConfig | No
 
 
 def expected_points(xy: np.ndarray, cams: Sequence[Camera], stride: int,
-                    person_width: float, person_height: float) -> np.ndarray:
+                    person_width: float, person_height: float, *,
+                    clip_to_image: bool = True) -> np.ndarray:
     """Points a fully visible person at each ground spot would give in each view.
 
     A person is a ``person_width x person_height`` metre board at the spot; in a view whose
     image contains the board's centre (in front of the camera), it covers
     ``(fx w / z) (fy h / z)`` pixels at its z-depth, i.e. that over ``stride^2`` sampled
-    points; elsewhere 0.
+    points; elsewhere 0. With ``clip_to_image`` only the part of that footprint inside the
+    image counts (a person whose legs the image's bottom edge cuts off cannot give the
+    points of the legs): the footprint is the board's rows from its foot to its top at the
+    centre's column, ``fx w / z`` pixels wide, clipped to the image.
 
     xy: (M, 2) metres; cams at processing resolution. Returns (M, V) float64 points.
     """
@@ -122,7 +126,24 @@ def expected_points(xy: np.ndarray, cams: Sequence[Camera], stride: int,
         inside &= (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (
             uv[:, 1] < cam.height)
         with np.errstate(divide="ignore", invalid="ignore"):
-            px = (cam.K[0, 0] * person_width / z) * (cam.K[1, 1] * person_height / z)
+            wpx = cam.K[0, 0] * person_width / z
+            hpx = cam.K[1, 1] * person_height / z
+            if clip_to_image:
+                foot, _ = project(np.concatenate([xy, np.zeros((xy.shape[0], 1))], axis=1), cam)
+                top, _ = project(np.concatenate([xy, np.full((xy.shape[0], 1), person_height)],
+                                                axis=1), cam)
+                v0 = np.minimum(foot[:, 1], top[:, 1])
+                v1 = np.maximum(foot[:, 1], top[:, 1])
+                # the board's own height in the image where foot and top project, else fy h / z
+                span = np.where(np.isfinite(v1 - v0) & (v1 > v0), v1 - v0, hpx)
+                mid = np.where(np.isfinite(v0 + v1), 0.5 * (v0 + v1), uv[:, 1])
+                v0, v1 = mid - 0.5 * span, mid + 0.5 * span
+                u0, u1 = uv[:, 0] - 0.5 * wpx, uv[:, 0] + 0.5 * wpx
+                frac_v = (np.clip(v1, 0, cam.height) - np.clip(v0, 0, cam.height)) / span
+                frac_u = (np.clip(u1, 0, cam.width) - np.clip(u0, 0, cam.width)) / wpx
+                px = wpx * hpx * np.clip(frac_u, 0, 1) * np.clip(frac_v, 0, 1)
+            else:
+                px = wpx * hpx
         out[:, j] = np.where(inside, px / stride**2, 0.0)
     return out
 
@@ -250,7 +271,8 @@ def cluster_confidence(clusters: Sequence[Cluster], point_views: np.ndarray,
         conf = counts.sum(axis=1).astype(np.float64)
     else:
         exp = expected_points(np.stack([c.centre for c in clusters]), cams, stride,
-                              cfg.person_width, cfg.person_height)
+                              cfg.person_width, cfg.person_height,
+                              clip_to_image=cfg.clip_expected)
         if cfg.normalise == "views":
             conf = counts.sum(axis=1) / np.maximum(exp.sum(axis=1), 1.0)
         else:

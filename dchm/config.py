@@ -325,6 +325,11 @@ class ClusteringConfig:
     person_width, person_height: the body a person can cover, metres; with the pixel
         footprint at each view's distance it gives the points a fully visible person would
         yield, which normalises the confidence (DESIGN.md "Few views per person").
+    clip_expected: the expected points count only the part of a person's footprint inside
+        the image (our addition): a person whom the image's edge cuts gives the points of
+        what it shows, not of a whole body. Scratch runs, shipped ONNX: terrace-dev all
+        frames 85.89 -> 86.19, test split 81.84 -> 82.07, MultiviewX 74.42 (the same),
+        synthetic 85.83 -> 86.33.
     normalise: ``"best_view"`` (confidence = points / expected points of the single best
         view, so one good view suffices), ``"views"`` (/ sum over the views that see the
         spot), or ``"none"`` (raw point count, the paper's).
@@ -367,6 +372,7 @@ class ClusteringConfig:
     nms_radius: float = 0.45
     person_width: float = 0.5
     person_height: float = 1.7
+    clip_expected: bool = True
     normalise: Literal["best_view", "views", "none"] = "best_view"
     min_confidence: float = 0.1
     multiview_confidence: float = 0.05
@@ -386,6 +392,9 @@ class ClusteringConfig:
         _num(self, "split_separation", 0)
         _num(self, "split_min_points", 1, integer=True)
         _choice(self, "position", ("median", "bearings"))
+        if not isinstance(self.clip_expected, bool):
+            raise ConfigError(f"ClusteringConfig.clip_expected: expected a bool, got "
+                              f"{self.clip_expected!r}")
         _num(self, "bearing_lateral", 0, lo_open=True)
         _num(self, "bearing_depth_window", 0, lo_open=True)
         _num(self, "bearing_min_points", 1, integer=True)

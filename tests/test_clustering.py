@@ -108,6 +108,22 @@ def test_expected_points_fall_with_distance_squared() -> None:
     np.testing.assert_allclose(exp[:2, 0], expect)
 
 
+def test_expected_points_count_only_what_the_image_shows() -> None:
+    # a camera 1.5 m high looking ahead: a person 1.5 m in front has the feet below the
+    # image's bottom edge; one 6 m away is whole in the picture
+    cam = look_at("C1", (0.0, 0.0, 1.5), (0.0, 5.0, 1.0))
+    xy = np.array([[0.0, 1.5], [0.0, 6.0]])
+    whole = expected_points(xy, [cam], 1, 0.5, 1.7, clip_to_image=False)[:, 0]
+    seen = expected_points(xy, [cam], 1, 0.5, 1.7)[:, 0]
+    foot = cam.project(np.array([[0.0, 1.5, 0.0], [0.0, 1.5, 1.7]]))[0]
+    assert foot[0, 1] > cam.height > foot[1, 1] > 0          # the image cuts the legs off
+    frac = (cam.height - foot[1, 1]) / (foot[0, 1] - foot[1, 1])
+    assert seen[0] == pytest.approx(whole[0] * frac, rel=0.02)
+    assert seen[1] == pytest.approx(whole[1])
+    with pytest.raises(ConfigError, match="clip_expected"):
+        ClusteringConfig(clip_expected=1)  # type: ignore[arg-type]
+
+
 def test_confidence_normalised_per_best_view() -> None:
     cams = two_cameras()
     centre = np.array([2.0, 3.0])
