@@ -104,7 +104,7 @@ def cluster_by_id(xy: np.ndarray, ids: np.ndarray, config: ClusteringConfig | No
 
 def expected_points(xy: np.ndarray, cams: Sequence[Camera], stride: int,
                     person_width: float, person_height: float, *,
-                    clip_to_image: bool = True) -> np.ndarray:
+                    clip_to_image: bool = False) -> np.ndarray:
     """Points a fully visible person at each ground spot would give in each view.
 
     A person is a ``person_width x person_height`` metre board at the spot; in a view whose

@@ -326,10 +326,12 @@ class ClusteringConfig:
         footprint at each view's distance it gives the points a fully visible person would
         yield, which normalises the confidence (DESIGN.md "Few views per person").
     clip_expected: the expected points count only the part of a person's footprint inside
-        the image (our addition): a person whom the image's edge cuts gives the points of
-        what it shows, not of a whole body. Scratch runs, shipped ONNX: terrace-dev all
-        frames 85.89 -> 86.19, test split 81.84 -> 82.07, MultiviewX 74.42 (the same),
-        synthetic 85.83 -> 86.33.
+        the image (our addition, off by default): a person whom the image's edge cuts gives
+        the points of what it shows, not of a whole body. It won a little and lost a
+        little, so it is not a default: real bench, shipped ONNX, terrace-dev all frames
+        85.9 -> 86.2, test split 81.8 -> 82.1, MultiviewX 74.4 (the same), synthetic 85.8 ->
+        86.3; but ``bench/accuracy.py`` synthetic with given masks 94.2 -> 93.7 and
+        MultiviewX 74.0 -> 73.5.
     normalise: ``"best_view"`` (confidence = points / expected points of the single best
         view, so one good view suffices), ``"views"`` (/ sum over the views that see the
         spot), or ``"none"`` (raw point count, the paper's).
@@ -372,7 +374,7 @@ class ClusteringConfig:
     nms_radius: float = 0.45
     person_width: float = 0.5
     person_height: float = 1.7
-    clip_expected: bool = True
+    clip_expected: bool = False
     normalise: Literal["best_view", "views", "none"] = "best_view"
     min_confidence: float = 0.1
     multiview_confidence: float = 0.05

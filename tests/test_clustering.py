@@ -113,8 +113,8 @@ def test_expected_points_count_only_what_the_image_shows() -> None:
     # image's bottom edge; one 6 m away is whole in the picture
     cam = look_at("C1", (0.0, 0.0, 1.5), (0.0, 5.0, 1.0))
     xy = np.array([[0.0, 1.5], [0.0, 6.0]])
-    whole = expected_points(xy, [cam], 1, 0.5, 1.7, clip_to_image=False)[:, 0]
-    seen = expected_points(xy, [cam], 1, 0.5, 1.7)[:, 0]
+    whole = expected_points(xy, [cam], 1, 0.5, 1.7)[:, 0]
+    seen = expected_points(xy, [cam], 1, 0.5, 1.7, clip_to_image=True)[:, 0]
     foot = cam.project(np.array([[0.0, 1.5, 0.0], [0.0, 1.5, 1.7]]))[0]
     assert foot[0, 1] > cam.height > foot[1, 1] > 0          # the image cuts the legs off
     frac = (cam.height - foot[1, 1]) / (foot[0, 1] - foot[1, 1])
