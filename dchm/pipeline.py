@@ -34,6 +34,7 @@ import numpy as np
 from .box_feet import ViewFeet, box_feet, foot_args
 from .calibration import Calibration, Camera
 from .clustering import (
+    Cluster,
     cluster_by_id,
     cluster_confidence,
     cluster_masks,
@@ -565,8 +566,7 @@ class Detector:
                                   views))
         return dets
 
-
-    def _boxed_singles(self, clusters: list, g: Gaussians, conf: np.ndarray,
+    def _boxed_singles(self, clusters: list[Cluster], g: Gaussians, conf: np.ndarray,
                        counts: np.ndarray, passed: np.ndarray, single: np.ndarray,
                        feet: list[ViewFeet], min_points: int, labels: list[np.ndarray]
                        ) -> np.ndarray:
@@ -598,6 +598,7 @@ class Detector:
                     continue
             out[i] = True
         return out
+
 
 def _foot_args(feet: list[ViewFeet] | None, j: int) -> dict[str, dict[int, np.ndarray] | None]:
     """The cardboard's ``foot_floor`` / ``foot_rows`` arguments for view ``j``."""
