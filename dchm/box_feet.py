@@ -29,6 +29,7 @@ Pure numpy; pixels at the labels' resolution, boxes ``x1, y1, x2, y2`` in pixel 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -95,6 +96,18 @@ def _holds(rows: np.ndarray, cols: np.ndarray, box: np.ndarray, core: float, con
     return bool(((r >= y1 - top_margin * h) & (r <= y2 + bottom_margin * h)).mean() >= contain)
 
 
+def _blobs(lab: np.ndarray) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """Yield ``(label, rows, cols)`` of each label > 0 of ``lab``, ascending (one sort)."""
+    rr, cc = np.nonzero(lab > 0)
+    vv = lab[rr, cc]
+    order = np.argsort(vv, kind="stable")
+    rr, cc, vv = rr[order], cc[order], vv[order]
+    starts = np.flatnonzero(np.r_[True, vv[1:] != vv[:-1]])
+    ends = np.r_[starts[1:], vv.size]
+    for s, e in zip(starts, ends, strict=True):
+        yield int(vv[s]), rr[s:e], cc[s:e]
+
+
 def _foot_row(box: np.ndarray, foot_shift: float, height: int) -> int:
     x1, y1, x2, y2 = box
     return int(np.clip(np.ceil(y2 - foot_shift * (y2 - y1)) - 1, 0, height - 1))
@@ -133,14 +146,7 @@ def split_by_boxes(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
     if len(b) < 2 or not (lab > 0).any():
         return out, rows_of
     nxt = int(lab.max()) + 1
-    rr, cc = np.nonzero(lab > 0)
-    vv = lab[rr, cc]
-    order = np.argsort(vv, kind="stable")
-    rr, cc, vv = rr[order], cc[order], vv[order]
-    starts = np.flatnonzero(np.r_[True, vv[1:] != vv[:-1]])
-    ends = np.r_[starts[1:], vv.size]
-    for s, e in zip(starts, ends, strict=True):
-        ys, xs = rr[s:e], cc[s:e]
+    for label, ys, xs in _blobs(lab):
         held = [i for i in range(len(b))
                 if _holds(ys, xs, b[i], core, contain, top_margin, bottom_margin, min_pixels)]
         if len(held) < 2:
@@ -158,7 +164,7 @@ def split_by_boxes(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
             if not sel.any():
                 continue
             if j == 0:
-                new = int(vv[s])
+                new = label
             else:
                 new, nxt = nxt, nxt + 1
             out[ys[sel], xs[sel]] = new
@@ -248,16 +254,9 @@ def boxed_labels(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6,
     b = _valid_boxes(boxes)
     if len(b) == 0 or not (lab > 0).any():
         return frozenset()
-    rr, cc = np.nonzero(lab > 0)
-    vv = lab[rr, cc]
-    out = set()
-    for v in np.unique(vv):
-        sel = vv == v
-        ys, xs = rr[sel], cc[sel]
-        if any(_holds(ys, xs, box, core, contain, top_margin, bottom_margin, min_pixels)
-               for box in b):
-            out.add(int(v))
-    return frozenset(out)
+    return frozenset(label for label, ys, xs in _blobs(lab)
+                     if any(_holds(ys, xs, box, core, contain, top_margin, bottom_margin,
+                                   min_pixels) for box in b))
 
 
 def box_feet(labels: np.ndarray, boxes: np.ndarray, *, core: float = 0.6, contain: float = 0.9,

@@ -580,7 +580,8 @@ class BoxFeetConfig:
         least this many of its pixels (pixels at processing resolution; a sliver that only
         grazes a box is not that person).
     boxed_confidence: the confidence a detection with the points of one view only needs
-        when a person box holds the mask that gave them (:func:`dchm.clustering.cluster_boxed`;
+        when a person box holds the mask that gave most of them
+        (:func:`dchm.clustering.dominant_masks`, :attr:`dchm.box_feet.ViewFeet.boxed`;
         instead of ``clustering.min_confidence``, or ``noisy.min_confidence`` on noisy
         footage; a value at or above that changes nothing). The person detector is
         evidence of its own that false foreground lacks: a person whom the other views

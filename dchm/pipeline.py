@@ -535,8 +535,8 @@ class Detector:
         ok = conf >= np.where(multiview, min(cc.multiview_confidence, cc.min_confidence),
                               cc.min_confidence)
         if feet is not None:
-            ok |= self._boxed_singles(clusters, g, conf, counts, ok, ~multiview, feet,
-                                      cc.min_samples, labels)
+            ok |= self._boxed_singles(clusters, centres, g, conf, counts, ok, ~multiview,
+                                      feet, cc.min_samples, labels)
         ok &= crop_to_area(centres, self.calibration.ground, cc.ground_margin)
         pc = self.config.plausibility
         if pc.view_support and ok.any():
@@ -566,11 +566,12 @@ class Detector:
                                   views))
         return dets
 
-    def _boxed_singles(self, clusters: list[Cluster], g: Gaussians, conf: np.ndarray,
-                       counts: np.ndarray, passed: np.ndarray, single: np.ndarray,
-                       feet: list[ViewFeet], min_points: int, labels: list[np.ndarray]
-                       ) -> np.ndarray:
-        """(K,) bool: the clusters with one view's points (``single``) that a person box
+    def _boxed_singles(self, clusters: list[Cluster], centres: np.ndarray, g: Gaussians,
+                       conf: np.ndarray, counts: np.ndarray, passed: np.ndarray,
+                       single: np.ndarray, feet: list[ViewFeet], min_points: int,
+                       labels: list[np.ndarray]) -> np.ndarray:
+        """(K,) bool: of the clusters (``centres``: their (K, 2) ground positions, metres),
+        those with one view's points (``single``) that a person box
         vouches for at ``config.box_feet.boxed_confidence``: a box holds the mask that gave
         most of their points, and no cluster that passes on its own (``passed``) has
         ``min_points`` points of that mask or stands on it in that view (one mask is one
@@ -586,13 +587,13 @@ class Detector:
                             strict=True):
             if on:
                 taken |= keys
-        centres = np.stack([c.centre for c in clusters])[passed]
+        placed = centres[passed]
         for i in np.nonzero(cand)[0]:
             v, lab = int(dom[i, 0]), int(dom[i, 1])
             if v < 0 or lab not in feet[v].boxed or (v, lab) in taken:
                 continue
-            if len(centres):  # a person the other views placed stands on this mask
-                _, on = view_support(centres, [self.cameras[v]], [labels[v] == lab],
+            if len(placed):  # a person the other views placed stands on this mask
+                _, on = view_support(placed, [self.cameras[v]], [labels[v] == lab],
                                      dilation=0)
                 if on.any():
                     continue
