@@ -495,10 +495,24 @@ class NoisyFootageConfig:
         need it (terrace-dev, every other frame: 75.7 with it, 74.8 without), clean footage
         loses thin and far people to it.
     drop_cut_bottom: blobs that touch the image's bottom row give no points (their feet are
-        out of the picture, so cardboard depth places them too near the camera); the other
+        out of the picture, so cardboard depth places them too far from the camera); the other
         views place those people. Off: on terrace-dev it halved the offset errors (28 -> 16)
         but lost as many people, MODA 62.4 against 63.0 (ONNX), 61.5 against 61.4
         (cardboard).
+    cut_scales: masks that the image's bottom edge cuts (``cut_min_pixels`` pixels or more
+        on its last row) are tried at these fractions of their depth, nearer the camera,
+        after the consistency gate; the one the other views confirm best is kept when it
+        beats the gated depth's agreement by more than ``cut_margin``
+        (:func:`dchm.consistency.nearer_cut_masks`; empty = off). Their feet are below the
+        picture, so the board on their lowest row stands too far. 0.5-0.9 (real bench, this
+        change): terrace-dev all frames shipped ONNX 86.3 -> 86.8 (MODP 61.2 -> 61.5,
+        offsets 41 / 42 -> 39 / 40), cardboard 84.6 -> 85.2; test split site-trained 85.7
+        (the same), shipped 84.1 -> 84.8, cardboard 85.1 -> 84.4; 0.6-0.9 (scratch runs):
+        all frames 86.86, test split site-trained 85.52. On clean footage it did not pay
+        (MultiviewX 74.42 -> 73.95, synthetic 85.83 -> 86.00), hence here.
+    cut_margin: agreement gain a nearer depth needs (fraction, [0, 1]).
+    cut_min_pixels: a mask with this many pixels on the last row counts as cut (pixels at
+        processing resolution).
     """
 
     mode: Literal["auto", "on", "off"] = "auto"
@@ -511,9 +525,23 @@ class NoisyFootageConfig:
     nms_radius: float = 0.45
     open_radius: int = 1
     drop_cut_bottom: bool = False
+    cut_scales: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9)
+    cut_margin: float = 0.05
+    cut_min_pixels: int = 3
 
     def __post_init__(self) -> None:
         _choice(self, "mode", ("auto", "on", "off"))
+        scales = self.cut_scales
+        if isinstance(scales, list):
+            object.__setattr__(self, "cut_scales", tuple(scales))
+            scales = self.cut_scales
+        if not isinstance(scales, tuple) or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < 10
+                for x in scales):
+            raise ConfigError(f"NoisyFootageConfig.cut_scales: expected a list of depth "
+                              f"fractions in (0, 10), got {scales!r}")
+        _num(self, "cut_margin", 0, 1)
+        _num(self, "cut_min_pixels", 1, integer=True)
         if not isinstance(self.drop_cut_bottom, bool):
             raise ConfigError(f"NoisyFootageConfig.drop_cut_bottom: expected a bool, got "
                               f"{self.drop_cut_bottom!r}")
@@ -663,8 +691,9 @@ class DetectorConfig:
                                   f"{type(getattr(self, name)).__name__}")
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready nested dict (round-trips through :meth:`from_dict`)."""
-        return dataclasses.asdict(self)
+        """JSON-ready nested dict (round-trips through :meth:`from_dict`; tuples as lists)."""
+        return dataclasses.asdict(self, dict_factory=lambda kv: {
+            k: list(v) if isinstance(v, tuple) else v for k, v in kv})
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | None) -> DetectorConfig:

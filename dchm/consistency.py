@@ -10,7 +10,9 @@ views that see the spot; a misplaced one spills onto background.
 (point, other view) pairs, over the views that see a point, whose pixel is foreground.
 :func:`select_consistent_depth` keeps, per mask, the network's depth unless the alternative
 (the cardboard depth, which needs no learning) agrees with the other views by more than a
-margin. Pure numpy over per-view arrays; cameras at the maps' resolution.
+margin. :func:`nearer_cut_masks` tries the masks that the image's bottom edge cuts nearer
+to the camera (their feet are below the picture, so a board standing on their lowest row
+stands too far). Pure numpy over per-view arrays; cameras at the maps' resolution.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 from .calibration import Camera
 from .fusion import backproject_foreground, foreground_votes
 
-__all__ = ["GateStats", "instance_agreement", "select_consistent_depth"]
+__all__ = ["GateStats", "instance_agreement", "select_consistent_depth", "nearer_cut_masks"]
 
 
 @dataclass(frozen=True)
@@ -107,3 +109,47 @@ def select_consistent_depth(labels: Sequence[np.ndarray], depths: Sequence[np.nd
             res[m] = np.asarray(alt, np.float32)[m]
         out.append(res)
     return out, GateStats(n_inst, n_sw)
+
+
+def nearer_cut_masks(labels: Sequence[np.ndarray], depths: Sequence[np.ndarray],
+                     cams: Sequence[Camera], *, scales: Sequence[float], margin: float,
+                     min_pixels: int = 3, stride: int = 2) -> tuple[list[np.ndarray], int]:
+    """Move the masks that the image's bottom edge cuts nearer, where the other views agree.
+
+    A person whose feet are below the picture has their lowest visible row on the image's
+    last row; a board standing there (the cardboard depth, and a network that leans on it)
+    puts them too far from the camera. For each mask with at least ``min_pixels`` pixels on
+    the last row, each of ``scales`` (fractions of its current depth, < 1 = nearer) is
+    scored by :func:`instance_agreement`; the best one replaces the mask's depth when it
+    agrees with the other views by more than ``margin`` over the current depth.
+
+    labels: per view (H, W) int labels; depths: per view (H, W) float metres; cams: the
+    cameras at the maps' resolution; margin: fraction in [0, 1]. Returns (per view (H, W)
+    float32 depth maps, how many masks moved). Masks no other view sees keep their depth.
+    """
+    if not 0.0 <= margin <= 1.0:
+        raise ValueError(f"margin must be in [0, 1], got {margin!r}")
+    out = [np.asarray(d, np.float32).copy() for d in depths]
+    moved = 0
+    if not scales:
+        return out, moved
+    for j, lab in enumerate(labels):
+        lab = np.asarray(lab)
+        ids, n = np.unique(lab[-1][lab[-1] > 0], return_counts=True)
+        cut = [int(i) for i, k in zip(ids, n, strict=True) if k >= min_pixels]
+        if not cut:
+            continue
+        cur = instance_agreement(lab, out[j], j, cams, labels, stride=stride)
+        best = {i: (cur.get(i, float("nan")) + margin, 1.0) for i in cut}
+        for sc in scales:
+            a = instance_agreement(lab, out[j] * np.float32(sc), j, cams, labels, stride=stride)
+            for i in cut:
+                s = a.get(i, float("nan"))
+                if np.isfinite(s) and np.isfinite(best[i][0]) and s > best[i][0]:
+                    best[i] = (s, float(sc))
+        for i, (_, sc) in best.items():
+            if sc != 1.0:
+                m = lab == i
+                out[j][m] *= np.float32(sc)
+                moved += 1
+    return out, moved

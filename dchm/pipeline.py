@@ -45,7 +45,7 @@ from .clustering import (
     split_by_masks,
 )
 from .config import ClusteringConfig, DetectorConfig, FusionConfig
-from .consistency import GateStats, select_consistent_depth
+from .consistency import GateStats, nearer_cut_masks, select_consistent_depth
 from .depth import (
     CardboardDepth,
     DepthError,
@@ -360,6 +360,12 @@ class Detector:
         if boards is not None:
             depth, stats = self.gate_depth(labels, depth, boards)
             switched = stats.switched
+        nc = cfg.noisy
+        if depths is None and nc.cut_scales and self.noisy:
+            # people whose feet the image's bottom edge cuts off stand nearer than their board
+            depth, _ = nearer_cut_masks(labels, depth, self.cameras, scales=nc.cut_scales,
+                                        margin=nc.cut_margin, min_pixels=nc.cut_min_pixels,
+                                        stride=cfg.fusion.stride)
         tm["gate"] = _ms(t)
 
         t = time.perf_counter()
@@ -608,7 +614,7 @@ def _foot_args(feet: list[ViewFeet] | None, j: int) -> dict[str, dict[int, np.nd
 
 def _without_cut_bottom(labels: np.ndarray) -> np.ndarray:
     """(H, W) labels with the blobs that touch the bottom image row removed: their feet are
-    out of the picture, so cardboard depth puts them too near the camera."""
+    out of the picture, so cardboard depth puts them too far from the camera."""
     cut = np.unique(labels[-1][labels[-1] > 0])
     if cut.size == 0:
         return labels

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from test_fusion import BOX, look_at, render_box, two_cameras
 
-from dchm.calibration import Calibration, GroundArea
+from dchm.calibration import Calibration, Camera, GroundArea
 from dchm.config import ConfigError, DepthConfig, DetectorConfig
-from dchm.consistency import instance_agreement, select_consistent_depth
+from dchm.consistency import instance_agreement, nearer_cut_masks, select_consistent_depth
 from dchm.depth import CardboardDepth, OracleDepth
 from dchm.pipeline import Detector
 from dchm.segmentation import GivenSegmenter
@@ -112,3 +112,74 @@ def test_detector_gates_a_network_but_never_cardboard_or_oracle_depth() -> None:
     assert not Detector(calib, depth=OracleDepth()).gated
     # depths handed in with the frame set replace the provider: nothing to gate
     assert on.detect(images, masks=masks, depths=depths).gate_switched == 0
+
+
+def _cut_at_the_bottom(cams, labs, deps):
+    """View C1 cropped just above the person's feet: the image's last row cuts the mask
+    (cropping bottom rows keeps K, so the camera stays exact)."""
+    rows = np.nonzero(labs[0].any(axis=1))[0]
+    h = int(rows.max()) - 6
+    c = cams[0]
+    crop = Camera(c.name, c.width, h, c.K, c.dist, c.R, c.t)
+    return [crop, *cams[1:]], [labs[0][:h], *labs[1:]], [deps[0][:h], *deps[1:]]
+
+
+def test_a_mask_cut_by_the_bottom_edge_is_moved_nearer_where_the_views_agree() -> None:
+    cams, labs, deps = _cut_at_the_bottom(*((c := three_cameras()), *_scene(c)))
+    assert (labs[0][-1] > 0).sum() >= 3
+    pushed = [d.copy() for d in deps]
+    pushed[0] = pushed[0] * 1.25           # its board stood on the last row: too far
+    pushed[1] = pushed[1] * 1.25           # C2 sees the feet: not cut, left alone
+    out, moved = nearer_cut_masks(labs, pushed, cams, scales=(0.5, 0.6, 0.7, 0.8, 0.9),
+                                  margin=0.05)
+    assert moved == 1
+    m = labs[0] > 0
+    np.testing.assert_allclose(out[0][m], deps[0][m], rtol=1e-5)   # 1.25 x 0.8 = 1
+    np.testing.assert_array_equal(out[1], pushed[1])
+    np.testing.assert_array_equal(out[2], pushed[2])
+    # at the right depth already, nothing nearer agrees better
+    same, moved = nearer_cut_masks(labs, deps, cams, scales=(0.5, 0.7, 0.9), margin=0.05)
+    assert moved == 0
+    for o, d in zip(same, deps, strict=True):
+        np.testing.assert_array_equal(o, d)
+    # no scales, or a margin nothing can beat: unchanged
+    for kw in ({"scales": (), "margin": 0.05}, {"scales": (0.8,), "margin": 1.0}):
+        _, moved = nearer_cut_masks(labs, pushed, cams, **kw)
+        assert moved == 0
+    with pytest.raises(ValueError, match="margin"):
+        nearer_cut_masks(labs, pushed, cams, scales=(0.7,), margin=-0.1)
+
+
+def test_cut_scales_are_validated_and_read_from_json_lists() -> None:
+    cfg = DetectorConfig.from_dict({"noisy": {"cut_scales": [0.6, 0.8]}})
+    assert cfg.noisy.cut_scales == (0.6, 0.8)
+    assert DetectorConfig.from_dict(cfg.to_dict()) == cfg
+    for bad in ([0.0], ["0.5"], 0.5, [True]):
+        with pytest.raises(ConfigError, match="cut_scales"):
+            DetectorConfig.from_dict({"noisy": {"cut_scales": bad}})
+
+
+def test_detector_moves_cut_masks_only_on_noisy_footage(monkeypatch: pytest.MonkeyPatch) -> None:
+    import dchm.pipeline as pipeline
+
+    cams, labs, deps = _cut_at_the_bottom(*((c := three_cameras()), *_scene(c)))
+    calib = Calibration(tuple(cams), GroundArea((-2.0, 6.0), (0.0, 6.0)))
+    images = {c.name: np.where(lab[..., None] > 0, 200, 90).astype(np.uint8).repeat(3, 2)
+              for c, lab in zip(cams, labs, strict=True)}
+    masks = {c.name: lab for c, lab in zip(cams, labs, strict=True)}
+    net = _PushBack({c.name: d for c, d in zip(cams, deps, strict=True)}, "C1")
+    moved: list[int] = []
+
+    def spy(*args, **kwargs):  # type: ignore[no-untyped-def]
+        out = nearer_cut_masks(*args, **kwargs)
+        moved.append(out[1])
+        return out
+
+    monkeypatch.setattr(pipeline, "nearer_cut_masks", spy)
+    for mode in ("on", "off"):
+        # the gate off, so that C1 keeps the network's depth, 1.4 x too far
+        cfg = DetectorConfig.from_dict({"noisy": {"mode": mode, "cut_scales": [0.5, 1 / 1.4]},
+                                        "box_feet": {"mode": "off"},
+                                        "depth": {"consistency_gate": False}})
+        Detector(calib, cfg, segmenter=GivenSegmenter(), depth=net).detect(images, masks=masks)
+    assert moved == [1]    # noisy: C1's mask (1.4 x too far) came nearer; clean: not run
