@@ -25,7 +25,8 @@ import numpy as np
 from .calibration import Camera
 from .fusion import backproject_foreground, foreground_votes
 
-__all__ = ["GateStats", "instance_agreement", "select_consistent_depth", "nearer_cut_masks"]
+__all__ = ["GateStats", "instance_agreement", "select_consistent_depth", "bottom_cut_labels",
+           "nearer_cut_masks"]
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,14 @@ def select_consistent_depth(labels: Sequence[np.ndarray], depths: Sequence[np.nd
     return out, GateStats(n_inst, n_sw)
 
 
+def bottom_cut_labels(labels: np.ndarray, min_pixels: int = 1) -> np.ndarray:
+    """Labels (> 0, ascending int) with at least ``min_pixels`` pixels on the image's last
+    row of ``labels`` (H, W): blobs whose feet are below the picture."""
+    last = np.asarray(labels)[-1]
+    ids, n = np.unique(last[last > 0], return_counts=True)
+    return ids[n >= min_pixels]
+
+
 def nearer_cut_masks(labels: Sequence[np.ndarray], depths: Sequence[np.ndarray],
                      cams: Sequence[Camera], *, scales: Sequence[float], margin: float,
                      min_pixels: int = 3, stride: int = 2) -> tuple[list[np.ndarray], int]:
@@ -135,14 +144,15 @@ def nearer_cut_masks(labels: Sequence[np.ndarray], depths: Sequence[np.ndarray],
         return out, moved
     for j, lab in enumerate(labels):
         lab = np.asarray(lab)
-        ids, n = np.unique(lab[-1][lab[-1] > 0], return_counts=True)
-        cut = [int(i) for i, k in zip(ids, n, strict=True) if k >= min_pixels]
+        cut = [int(i) for i in bottom_cut_labels(lab, min_pixels)]
         if not cut:
             continue
-        cur = instance_agreement(lab, out[j], j, cams, labels, stride=stride)
+        # only the cut masks are lifted and scored (a mask's agreement is its own points')
+        own = np.where(np.isin(lab, cut), lab, 0)
+        cur = instance_agreement(own, out[j], j, cams, labels, stride=stride)
         best = {i: (cur.get(i, float("nan")) + margin, 1.0) for i in cut}
         for sc in scales:
-            a = instance_agreement(lab, out[j] * np.float32(sc), j, cams, labels, stride=stride)
+            a = instance_agreement(own, out[j] * np.float32(sc), j, cams, labels, stride=stride)
             for i in cut:
                 s = a.get(i, float("nan"))
                 if np.isfinite(s) and np.isfinite(best[i][0]) and s > best[i][0]:

@@ -45,7 +45,12 @@ from .clustering import (
     split_by_masks,
 )
 from .config import ClusteringConfig, DetectorConfig, FusionConfig
-from .consistency import GateStats, nearer_cut_masks, select_consistent_depth
+from .consistency import (
+    GateStats,
+    bottom_cut_labels,
+    nearer_cut_masks,
+    select_consistent_depth,
+)
 from .depth import (
     CardboardDepth,
     DepthError,
@@ -587,15 +592,16 @@ class Detector:
         cand = single & ~passed & (conf >= bc)
         if not cand.any():
             return out
-        dom = dominant_masks(clusters, g.view, g.label, len(self.cameras), counts)
+        idx = np.nonzero(cand)[0]
+        dom = dominant_masks([clusters[i] for i in idx], g.view, g.label, len(self.cameras),
+                             counts[idx])
         taken: set[tuple[int, int]] = set()
-        for keys, on in zip(cluster_masks(clusters, g.view, g.label, min_points), passed,
-                            strict=True):
-            if on:
-                taken |= keys
+        for keys in cluster_masks([c for c, on in zip(clusters, passed, strict=True) if on],
+                                  g.view, g.label, min_points):
+            taken |= keys
         placed = centres[passed]
-        for i in np.nonzero(cand)[0]:
-            v, lab = int(dom[i, 0]), int(dom[i, 1])
+        for k, i in enumerate(idx):
+            v, lab = int(dom[k, 0]), int(dom[k, 1])
             if v < 0 or lab not in feet[v].boxed or (v, lab) in taken:
                 continue
             if len(placed):  # a person the other views placed stands on this mask
@@ -615,7 +621,7 @@ def _foot_args(feet: list[ViewFeet] | None, j: int) -> dict[str, dict[int, np.nd
 def _without_cut_bottom(labels: np.ndarray) -> np.ndarray:
     """(H, W) labels with the blobs that touch the bottom image row removed: their feet are
     out of the picture, so cardboard depth puts them too far from the camera."""
-    cut = np.unique(labels[-1][labels[-1] > 0])
+    cut = bottom_cut_labels(labels)
     if cut.size == 0:
         return labels
     return np.where(np.isin(labels, cut), 0, labels)
