@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -17,7 +18,10 @@ from dchm.simulation import (
     SceneConfig,
     SimulationError,
     annotations,
+    cold_start_scene_config,
+    cold_start_tiny_config,
     generate_scene,
+    preset_config,
     write_scene,
 )
 from dchm.simulation.people import body_parts
@@ -339,3 +343,179 @@ def test_cli_writes_and_refuses_non_empty(tmp_path: Path,
     assert main([*args, "--overwrite", "--seed", "5"]) == 0
     assert (tmp_path / "keep.txt").read_text() == "mine"
     assert json.loads((tmp_path / "scene.json").read_text())["seed"] == 5
+
+
+# --- Cold-start scenes: pauses, lighting drift, presets -------------------------------
+
+#: sha256 of a scene's trajectories and every rendered array (images, depths, masks,
+#: boxes), computed on main before the pause and lighting-drift fields existed: default
+#: settings must keep rendering these exact bytes.
+_MAIN_DIGESTS = {
+    "tiny": "b01735f1ca3f8184834710c846cacc41e138b2a96f1e63cbd859ad1c78bb8501",
+    "realism": "08ff59e3e2e62577cf330be67dd69a783c0c6c5d61c2e6e7358c6d2ecd1e6e92",
+}
+COLD_TINY = cold_start_tiny_config()
+
+
+def _scene_digest(cfg: SceneConfig) -> str:
+    scene = generate_scene(cfg)
+    h = hashlib.sha256()
+    tr = scene.trajectories
+    for a in (tr.positions, tr.headings, tr.phases):
+        h.update(np.ascontiguousarray(a).tobytes())
+    for fr in scene.frames():
+        for name in scene.calibration.names:
+            for a in (fr.images[name], fr.depths[name], fr.masks[name], fr.boxes[name]):
+                h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def cold_scene():
+    return generate_scene(COLD_TINY)
+
+
+def test_default_scenes_render_the_bytes_of_main() -> None:
+    realism = replace(TINY, people=6, frames=3, shadows=True, exposure_jitter=0.1,
+                      noise_sigma=2.0, groups=True)
+    assert _scene_digest(TINY) == _MAIN_DIGESTS["tiny"]
+    assert _scene_digest(realism) == _MAIN_DIGESTS["realism"]
+    scene = generate_scene(TINY)
+    assert not scene.trajectories.standing.any()
+    np.testing.assert_array_equal(scene.light_gain(1, "C1"), np.ones(3))
+
+
+def test_standing_people_do_not_move_and_walk_outside_their_pause(cold_scene) -> None:
+    tr = cold_scene.trajectories
+    st = tr.standing
+    assert st.any(axis=0).sum() == 2  # round(6 / 3)
+    step = np.linalg.norm(np.diff(tr.positions, axis=0), axis=2)  # (F - 1, P)
+    still = st[1:] & st[:-1]  # standing at both ends of the interval
+    assert still.sum() >= 2 * 7
+    assert np.all(step[still] == 0.0)
+    assert np.all(np.diff(tr.phases, axis=0)[still] == 0.0)  # gait frozen
+    # Walking otherwise: at least a slow walker's pace (speed >= 1 m/s, 0.5 s frames).
+    assert np.all(step[~still] >= 0.3)
+    for p in np.flatnonzero(st.any(axis=0)):
+        frames = np.flatnonzero(st[:, p])
+        assert np.all(np.diff(frames) == 1)  # one pause, in one piece
+        assert frames[0] == 0 or step[frames[0] - 1, p] >= 0.3  # walked up to it
+        # The body sways a little while standing, within pause_sway_deg.
+        h = tr.headings[frames, p]
+        assert np.all(np.abs(h - h[0]) <= np.radians(COLD_TINY.pause_sway_deg) + 1e-9)
+    # Others keep their distance from the standing ones.
+    p = tr.positions
+    d = np.linalg.norm(p[:, :, None] - p[:, None], axis=3) + np.eye(COLD_TINY.people) * 99
+    assert d.min() >= COLD_TINY.min_separation - 0.02
+
+
+def test_pauses_follow_the_configured_spans() -> None:
+    cfg = replace(TINY, people=8, frames=10, pause_fraction=0.5, pause_frames=(3, 4),
+                  pause_start=(2, 5), pause_sway_deg=0.0)
+    tr = generate_scene(cfg).trajectories
+    st = tr.standing
+    pausing = np.flatnonzero(st.any(axis=0))
+    assert pausing.size == 4
+    for p in pausing:
+        frames = np.flatnonzero(st[:, p])
+        assert 2 <= frames[0] <= 5 and 3 <= frames.size <= 4
+        assert np.all(tr.headings[frames, p] == tr.headings[frames[0], p])  # no sway
+    # Standing from frame 0 (started before the recording) and grouped walkers.
+    cfg0 = replace(cfg, pause_fraction=1.0, pause_start=(-2, 0), groups=True)
+    tr0 = generate_scene(cfg0).trajectories
+    assert np.all(tr0.standing[0])
+    step = np.linalg.norm(np.diff(tr0.positions, axis=0), axis=2)
+    assert np.all(step[tr0.standing[1:] & tr0.standing[:-1]] == 0.0)
+
+
+def test_light_drift_brightens_a_static_pixel_monotonically(tiny_scene) -> None:
+    cfg = replace(TINY, frames=6, light_drift=0.3)
+    scene = generate_scene(cfg)
+    frames = [scene.render(f) for f in range(cfg.frames)]
+    name = "C1"
+    static = np.all([fr.masks[name] == 0 for fr in frames], axis=0)
+    bg = scene.background_image(name).astype(float)
+    usable = static & np.all((bg > 40) & (bg < 180), axis=2)
+    assert usable.sum() > 1000
+    grey = np.array([fr.images[name][usable].astype(float).mean(axis=1) for fr in frames])
+    assert np.all(np.diff(grey, axis=0) >= 0)  # per pixel: never darker
+    mean = grey.mean(axis=1)
+    assert np.all(np.diff(mean) > 0)
+    scale = scene.drift_scale[name]
+    assert abs(mean[-1] / mean[0] - (1 + 0.3 * scale)) < 0.02
+    # Warmer as it brightens: red gains more than blue; the same curve in every camera.
+    gains = np.array([scene.light_gain(cfg.frames - 1, n) for n in scene.calibration.names])
+    assert np.all(gains[:, 0] > gains[:, 1]) and np.all(gains[:, 1] > gains[:, 2])
+    assert np.all(np.abs(gains[:, 1] - 1.3) <= 0.3 * cfg.light_spread + 1e-9)
+    np.testing.assert_array_equal(scene.light_gain(0, name), np.ones(3))
+    # Only the images change: depths and labels equal the drift-free scene's.
+    plain, drifted = tiny_scene.render(1), generate_scene(replace(TINY, light_drift=0.3))
+    np.testing.assert_array_equal(plain.masks[name], drifted.render(1).masks[name])
+    np.testing.assert_array_equal(plain.depths[name], drifted.render(1).depths[name])
+
+
+def test_light_drift_and_exposure_jitter_combine(tiny_scene) -> None:
+    jit = generate_scene(replace(TINY, exposure_jitter=0.1)).render(1)
+    both = generate_scene(replace(TINY, exposure_jitter=0.1, light_drift=-0.2)).render(1)
+    for name in tiny_scene.calibration.names:
+        a, b = jit.images[name].astype(float), both.images[name].astype(float)
+        ok = (a > 20) & (a < 235)
+        ratio = np.median(b[ok] / a[ok])
+        assert 0.7 < ratio < 0.9  # darker by the drift, on top of the jitter
+
+
+def test_cold_scene_is_deterministic(tmp_path: Path) -> None:
+    cfg = replace(COLD_TINY, frames=3)
+    write_scene(tmp_path / "a", cfg)
+    write_scene(tmp_path / "b", cfg)
+    assert _files(tmp_path / "a") == _files(tmp_path / "b")
+    meta = json.loads((tmp_path / "a" / "scene.json").read_text())
+    assert SceneConfig.from_dict(meta["config"]) == cfg
+    assert sum(p["standing"] is not None for p in meta["people"]) == 2
+
+
+def test_cold_start_presets() -> None:
+    full = cold_start_scene_config()
+    assert (full.layout, full.cameras, full.frames, full.width, full.height) == (
+        "wildtrack", 4, 40, 480, 270)
+    assert 10 <= full.people <= 12
+    assert (full.light_drift, full.noise_sigma, full.exposure_jitter) == (0.25, 2.0, 0.03)
+    assert round(full.pause_fraction * full.people) == full.people // 3
+    assert full.pause_frames[0] > full.frames / 2  # standing for most of the sequence
+    assert full.pause_start[0] < 0  # some have stood since before frame 0
+    tiny = cold_start_tiny_config()
+    assert (tiny.cameras, tiny.people, tiny.frames, tiny.width, tiny.height) == (
+        4, 6, 12, 240, 136)
+    assert cold_start_scene_config(seed=3).seed == 3
+    assert preset_config("cold-start", people=10).people == 10
+    with pytest.raises(SimulationError):
+        cold_start_scene_config(pause_fraction=2.0)
+    with pytest.raises(SimulationError):
+        cold_start_scene_config(no_such_field=1)
+    with pytest.raises(SimulationError):
+        preset_config("warm-start")
+
+
+def test_cold_start_preset_scene_is_hard_but_solvable() -> None:
+    """Frame 0 already holds people, standing ones among them, and everyone is seen."""
+    cfg = cold_start_scene_config()
+    scene = generate_scene(cfg)
+    st = scene.trajectories.standing
+    pausing = np.flatnonzero(st.any(axis=0))
+    assert pausing.size == 4
+    assert 2 <= st[0].sum() < pausing.size  # some standing from frame 0, some stop later
+    assert np.all(st.sum(axis=0)[pausing] >= cfg.frames / 2)
+    fr = scene.render(0)
+    assert np.all(fr.views_per_person() >= 1)
+    for name in scene.calibration.names:
+        assert np.mean(fr.images[name] == 255) < 0.01  # the drift does not saturate
+
+
+@pytest.mark.parametrize("kwargs", [dict(pause_fraction=-0.1), dict(pause_fraction=1.5),
+                                    dict(pause_frames=(0, 3)), dict(pause_frames=(5, 2)),
+                                    dict(pause_start=(1.5, 2)), dict(light_drift=-1.0),
+                                    dict(light_drift=1.5), dict(light_tint=-0.1),
+                                    dict(light_spread=1.0), dict(pause_sway_deg=-1.0)])
+def test_bad_cold_start_config_raises(kwargs: dict) -> None:
+    with pytest.raises(SimulationError):
+        SceneConfig(**kwargs)

@@ -78,6 +78,26 @@ class SceneConfig:
     group_size: inclusive range of cluster sizes.
     group_spacing: distance between neighbours in a cluster, metres.
 
+    Cold-start switches (all off by default; see docs/simulation.md)
+    -----------------------------------------------------------------
+    pause_fraction: fraction of the walkers (people, or clusters with ``groups``) that
+        stand still once, in [0, 1]; ``round(pause_fraction * walkers)`` of them pause.
+    pause_frames: inclusive range of a pause's length, frame sets (integers >= 1): the
+        person stands at one spot in that many consecutive frame sets.
+    pause_start: inclusive range of the frame index a pause starts at (integers). 0 =
+        standing from the first frame; a negative start means the person has stood since
+        before the recording began (standing at frame 0 for ``length + start`` frames).
+    pause_sway_deg: a standing person's body slowly turns to and fro by up to this much,
+        degrees (the ground position stays exactly fixed; 0 = frozen statue).
+    light_drift: relative change of the scene brightness over the sequence: frame ``f``'s
+        light gain runs smoothly (half cosine) from 1 at frame 0 to ``1 + light_drift`` at
+        the last frame, the same curve in every camera, applied to the whole image before
+        ``exposure_jitter`` and noise (0 = off; in (-1, 1]).
+    light_tint: colour temperature shift that goes with the drift: red gains an extra
+        ``light_tint * light_drift`` (relative) at the last frame and blue loses as much.
+    light_spread: each camera's drift amplitude is ``light_drift`` times a factor drawn
+        in ``[1 - s, 1 + s]`` (different white balance / exposure per camera), in [0, 1).
+
     grid_cell: positions grid cell, metres (positionIDs and ``gt.txt`` round to it).
     seed: the only source of randomness; the same seed gives identical output bytes.
     """
@@ -122,6 +142,13 @@ class SceneConfig:
     groups: bool = False
     group_size: tuple[int, int] = (2, 5)
     group_spacing: float = 0.6
+    pause_fraction: float = 0.0
+    pause_frames: tuple[int, int] = (6, 20)
+    pause_start: tuple[int, int] = (0, 4)
+    pause_sway_deg: float = 2.0
+    light_drift: float = 0.0
+    light_tint: float = 0.2
+    light_spread: float = 0.1
     grid_cell: float = 0.025
 
     def __post_init__(self) -> None:
@@ -182,6 +209,27 @@ class SceneConfig:
             raise bad("jpeg_quality", "must be None or an integer in [1, 100]")
         if self.wall_margin <= self.camera_offset[1] + 1.0:
             raise bad("wall_margin", "must exceed the camera offset by more than 1 m")
+        self._check_cold_start(bad, is_int)
+
+    def _check_cold_start(self, bad: Any, is_int: Any) -> None:
+        """Validate the pause and lighting-drift fields (see the class docstring)."""
+        for name in ("pause_frames", "pause_start"):
+            v = getattr(self, name)
+            if (not isinstance(v, tuple) or len(v) != 2 or not all(map(is_int, v))
+                    or v[0] > v[1]):
+                raise bad(name, "must be a (min, max) pair of integers with min <= max")
+        if self.pause_frames[0] < 1:
+            raise bad("pause_frames", "must be at least 1 frame set")
+        if not _finite(self.pause_fraction) or not 0.0 <= self.pause_fraction <= 1.0:
+            raise bad("pause_fraction", "must lie in [0, 1]")
+        if not _finite(self.pause_sway_deg) or not 0.0 <= self.pause_sway_deg <= 30.0:
+            raise bad("pause_sway_deg", "must lie in [0, 30] degrees")
+        if not _finite(self.light_drift) or not -1.0 < self.light_drift <= 1.0:
+            raise bad("light_drift", "must lie in (-1, 1]")
+        if not _finite(self.light_tint) or not 0.0 <= self.light_tint <= 1.0:
+            raise bad("light_tint", "must lie in [0, 1]")
+        if not _finite(self.light_spread) or not 0.0 <= self.light_spread < 1.0:
+            raise bad("light_spread", "must lie in [0, 1)")
 
     @property
     def visible_threshold(self) -> int:

@@ -5,6 +5,9 @@ ground, so both feet always touch z = 0) and two arms, swinging with the walking
 Walkers (a single person, or a dense cluster with ``groups``) keep a constant speed, turn
 gently (Ornstein-Uhlenbeck heading noise), steer away from each other and from the area
 edges, and are projected back to a hard minimum centre distance every sub-step.
+With ``pause_fraction`` some walkers stand still once (:class:`Pauses`): position, heading
+and gait phase frozen, the body turning a little to and fro; the others steer around them
+and the separation projection never pushes them.
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ __all__ = [
     "PART_NAMES",
     "Bodies",
     "Trajectories",
+    "Pauses",
     "BodyParts",
     "make_bodies",
+    "draw_pauses",
     "simulate_walk",
     "body_parts",
 ]
@@ -31,6 +36,7 @@ __all__ = [
 PART_NAMES = ("head", "torso", "leg_left", "leg_right", "arm_left", "arm_right")
 _REF_HEIGHT = 1.75  # metres; body proportions below are for this height
 _PROJECTION_ITERS = 6
+_SWAY_PERIOD = (4.0, 8.0)  # seconds, range of one to-and-fro turn of a standing person
 
 _SKIN = np.array([[0.96, 0.80, 0.69], [0.87, 0.67, 0.52], [0.72, 0.52, 0.38],
                   [0.55, 0.38, 0.26], [0.38, 0.26, 0.18]])
@@ -65,12 +71,36 @@ class Trajectories:
 
     positions: (F, P, 2) metres (x, y) of the body centre line on the ground;
     headings: (F, P) radians, walking direction (0 = +x);
-    phases: (F, P) radians, gait phase (legs and arms swing with ``sin(phase)``).
+    phases: (F, P) radians, gait phase (legs and arms swing with ``sin(phase)``);
+    standing: (F, P) bool, the person is in a pause at that frame (its position equals
+    the previous and next frame's while both are in the same pause).
     """
 
     positions: np.ndarray
     headings: np.ndarray
     phases: np.ndarray
+    standing: np.ndarray
+
+
+@dataclass(frozen=True)
+class Pauses:
+    """When each of G walkers stands still: frames ``start <= f < stop`` (clipped to the
+    sequence; ``start == stop`` = never). sway: (G,) rad/s, angular frequency of the
+    standing body's slow to-and-fro turn (a period of 4 to 8 s)."""
+
+    start: np.ndarray
+    stop: np.ndarray
+    sway: np.ndarray
+
+    @classmethod
+    def none(cls, walkers: int) -> Pauses:
+        """Nobody pauses."""
+        z = np.zeros(walkers, np.int64)
+        return cls(z, z.copy(), np.zeros(walkers))
+
+    def active(self, frame: int) -> np.ndarray:
+        """(G,) bool: walkers standing at ``frame``."""
+        return (self.start <= frame) & (frame < self.stop)
 
 
 @dataclass(frozen=True)
@@ -181,17 +211,68 @@ def _place(radii: np.ndarray, lo: np.ndarray, hi: np.ndarray, rng: np.random.Gen
         "with the requested min_separation")
 
 
+def draw_pauses(config: SceneConfig, walkers: int, rng: np.random.Generator) -> Pauses:
+    """Pick ``round(pause_fraction * walkers)`` walkers and draw one pause each: a start in
+    ``pause_start`` and a length in ``pause_frames`` (frame sets, inclusive ranges)."""
+    k = min(walkers, math.floor(config.pause_fraction * walkers + 0.5))
+    if k == 0:
+        return Pauses.none(walkers)
+    who = np.sort(rng.choice(walkers, size=k, replace=False))
+    first = rng.integers(config.pause_start[0], config.pause_start[1] + 1, k)
+    length = rng.integers(config.pause_frames[0], config.pause_frames[1] + 1, k)
+    start, stop = np.zeros(walkers, np.int64), np.zeros(walkers, np.int64)
+    start[who] = np.clip(first, 0, config.frames)
+    stop[who] = np.clip(first + length, 0, config.frames)
+    stop = np.maximum(stop, start)
+    sway = np.zeros(walkers)
+    sway[who] = 2 * math.pi / rng.uniform(*_SWAY_PERIOD, k)
+    return Pauses(start, stop, sway)
+
+
+def _push_apart(pos: np.ndarray, pair_min: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                fixed: np.ndarray | None) -> np.ndarray:
+    """Project walker centres (G, 2) back to ``|p_i - p_j| >= pair_min`` inside [lo, hi].
+
+    fixed: (G,) bool walkers that must not move (standing), or None: a pair of movers
+    shares a correction half and half, a mover next to a fixed walker takes all of it.
+    """
+    ng = pos.shape[0]
+
+    def clip(p: np.ndarray) -> np.ndarray:
+        inside = np.clip(p, lo, hi)
+        return inside if fixed is None else np.where(fixed[:, None], p, inside)
+
+    share = None if fixed is None else np.where(
+        fixed[:, None], 0.0, np.where(fixed[None, :], 1.0, 0.5))
+    for _ in range(_PROJECTION_ITERS):
+        pos = clip(pos)
+        diff = pos[:, None] - pos[None]
+        dist = np.linalg.norm(diff, axis=2) + np.eye(ng) * 1e9
+        short = np.clip(pair_min - dist, 0, None)
+        if not np.any(short > 1e-9):
+            break
+        if share is None:
+            pos = pos + 0.5 * np.sum(diff / dist[..., None] * short[..., None], axis=1)
+        else:
+            pos = pos + np.sum(diff / dist[..., None] * (short * share)[..., None], axis=1)
+    return clip(pos)
+
+
 def simulate_walk(config: SceneConfig, bodies: Bodies, area: GroundArea,
-                  rng: np.random.Generator) -> Trajectories:
+                  rng: np.random.Generator, pauses: Pauses | None = None) -> Trajectories:
     """Walk everyone for ``config.frames`` frames, ``frame_interval`` seconds apart.
 
-    Returns positions that stay at least ``edge_margin`` inside the area and (up to the
-    projection's accuracy) at least ``min_separation`` apart.
+    pauses: who stands still when (default nobody); a standing walker keeps its position,
+    heading and gait phase from the pause's first frame to its last. Returns positions that
+    stay at least ``edge_margin`` inside the area and (up to the projection's accuracy) at
+    least ``min_separation`` apart.
     """
     n, nf = len(bodies), config.frames
     if n == 0:
-        return Trajectories(np.zeros((nf, 0, 2)), np.zeros((nf, 0)), np.zeros((nf, 0)))
+        return Trajectories(np.zeros((nf, 0, 2)), np.zeros((nf, 0)), np.zeros((nf, 0)),
+                            np.zeros((nf, 0), bool))
     ng = int(bodies.group.max()) + 1
+    pauses = pauses if pauses is not None else Pauses.none(ng)
     members = [np.flatnonzero(bodies.group == g) for g in range(ng)]
     offsets = np.zeros((n, 2))
     g_radius = np.zeros(ng)
@@ -213,15 +294,21 @@ def simulate_walk(config: SceneConfig, bodies: Bodies, area: GroundArea,
     out_p = np.zeros((nf, n, 2))
     out_h = np.zeros((nf, n))
     out_ph = np.zeros((nf, n))
+    out_st = np.zeros((nf, n), bool)
     gidx = bodies.group
 
     def persons() -> np.ndarray:
         return pos[gidx] + np.einsum("nij,nj->ni", _rot(heading[gidx]), offsets)
 
     pair_min = g_radius[:, None] + g_radius[None, :]
+    sway_amp = math.radians(config.pause_sway_deg)
     for f in range(nf):
         if f > 0:
+            # Standing through this interval: in a pause at both its ends.
+            still = pauses.active(f - 1) & pauses.active(f)
+            fixed = still if np.any(still) else None
             for _ in range(config.substeps):
+                held = heading
                 omega += -omega / config.turn_time * dt + config.turn_noise * math.sqrt(dt) \
                     * rng.standard_normal(ng)
                 heading = heading + omega * dt
@@ -242,23 +329,26 @@ def simulate_walk(config: SceneConfig, bodies: Bodies, area: GroundArea,
                                -config.max_turn_rate * dt, config.max_turn_rate * dt)
                 heading = heading + turn
                 step = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], 1) * dt
+                if fixed is not None:
+                    # Standing: no step, no turning; the turning noise restarts from rest.
+                    heading = np.where(fixed, held, heading)
+                    omega = np.where(fixed, 0.0, omega)
+                    step = np.where(fixed[:, None], 0.0, step)
                 prev = pos.copy()
-                pos = pos + step
-                for _ in range(_PROJECTION_ITERS):
-                    pos = np.clip(pos, inner_lo, inner_hi)
-                    diff = pos[:, None] - pos[None]
-                    dist = np.linalg.norm(diff, axis=2) + np.eye(ng) * 1e9
-                    short = np.clip(pair_min - dist, 0, None)
-                    if not np.any(short > 1e-9):
-                        break
-                    pos = pos + 0.5 * np.sum(diff / dist[..., None] * short[..., None], axis=1)
-                pos = np.clip(pos, inner_lo, inner_hi)
+                pos = _push_apart(pos + step, pair_min, inner_lo, inner_hi, fixed)
                 moved = np.linalg.norm(pos - prev, axis=1)
                 phase = phase + 2 * math.pi * moved[gidx] / stride
         out_p[f] = persons()
         out_h[f] = heading[gidx]
         out_ph[f] = phase
-    return Trajectories(out_p, out_h, out_ph)
+        standing = pauses.active(f)
+        if np.any(standing) and sway_amp > 0:
+            # From 0 at the pause's first frame, so the body does not jerk when it stops.
+            t = (f - pauses.start) * config.frame_interval
+            turn_now = sway_amp * np.sin(pauses.sway * t)
+            out_h[f] += np.where(standing, turn_now, 0.0)[gidx]
+        out_st[f] = standing[gidx]
+    return Trajectories(out_p, out_h, out_ph, out_st)
 
 
 def _segment_ellipsoid(a: np.ndarray, b: np.ndarray, lateral: np.ndarray, r_fwd: float,

@@ -511,11 +511,15 @@ def cast_shadows(cam: Camera, rays: tuple[np.ndarray, np.ndarray], background: B
     layer.rgb[shadowed] *= np.float32(strength)
 
 
-def finish_image(rgb: np.ndarray, gain: float, noise_sigma: float,
+def finish_image(rgb: np.ndarray, gain: float | np.ndarray, noise_sigma: float,
                  rng: np.random.Generator | None) -> np.ndarray:
-    """Linear float RGB (H, W, 3) in [0, 1] -> uint8 RGB after exposure gain and Gaussian
-    sensor noise of ``noise_sigma`` grey levels (needs ``rng`` when > 0)."""
-    x = rgb * np.float32(255.0 * gain)
+    """Linear float RGB (H, W, 3) in [0, 1] -> uint8 RGB after exposure gain (a number, or
+    (3,) per channel) and Gaussian sensor noise of ``noise_sigma`` grey levels (needs
+    ``rng`` when > 0)."""
+    if np.ndim(gain) == 0:
+        x = rgb * np.float32(255.0 * float(gain))
+    else:
+        x = rgb * (255.0 * np.asarray(gain, np.float64)).astype(np.float32)
     if noise_sigma > 0:
         if rng is None:
             raise ValueError("finish_image: noise needs a random generator")

@@ -13,7 +13,16 @@ from ..calibration import Calibration, Camera, GroundArea
 from ..grid import PositionGrid
 from .config import SceneConfig
 from .layouts import StaticBox, make_cameras, make_objects, site_area
-from .people import Bodies, BodyParts, Trajectories, body_parts, make_bodies, simulate_walk
+from .people import (
+    Bodies,
+    BodyParts,
+    Pauses,
+    Trajectories,
+    body_parts,
+    draw_pauses,
+    make_bodies,
+    simulate_walk,
+)
 from .render import (
     Background,
     Lighting,
@@ -24,7 +33,7 @@ from .render import (
     render_people,
 )
 
-__all__ = ["GRID_CELL", "SceneFrame", "Scene", "generate_scene", "grid_shape"]
+__all__ = ["GRID_CELL", "SceneFrame", "Scene", "drift_gain", "generate_scene", "grid_shape"]
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +43,7 @@ GRID_CELL = 0.025
 # Independent random streams (``default_rng([seed, stream])``), so changing one part of
 # the generator does not reshuffle the others and frames can be rendered in any order.
 _STREAM_CAMERAS, _STREAM_OBJECTS, _STREAM_LIGHT, _STREAM_BODIES, _STREAM_WALK = 1, 2, 3, 4, 5
-_STREAM_FRAME = 6
+_STREAM_FRAME, _STREAM_PAUSES, _STREAM_DRIFT = 6, 7, 8
 
 
 def grid_shape(area: GroundArea, cell: float = GRID_CELL) -> tuple[int, int]:
@@ -80,7 +89,8 @@ class Scene:
     """Everything static about a scene, plus per-frame rendering.
 
     Built by :func:`generate_scene`. ``backgrounds[name]`` holds the empty site's render,
-    z-depth (``inf`` on sky) and surface kinds per camera.
+    z-depth (``inf`` on sky) and surface kinds per camera. ``pauses``: who stands still
+    when (per walker); ``drift_scale[name]``: camera ``name``'s factor on ``light_drift``.
     """
 
     config: SceneConfig
@@ -90,6 +100,8 @@ class Scene:
     bodies: Bodies
     trajectories: Trajectories
     backgrounds: dict[str, Background]
+    pauses: Pauses
+    drift_scale: dict[str, float]
     _rays: dict[str, tuple[np.ndarray, np.ndarray]] = field(repr=False)
     _planes: dict[str, np.ndarray] = field(repr=False)
 
@@ -120,6 +132,11 @@ class Scene:
         d = self.backgrounds[name].depth
         return np.where(np.isfinite(d), d, 0.0).astype(np.float32)
 
+    def light_gain(self, frame: int, name: str) -> np.ndarray:
+        """(3,) RGB gain of the lighting drift at ``frame`` in camera ``name`` (all 1 when
+        ``light_drift`` is 0); exposure jitter comes on top of it."""
+        return drift_gain(self.config, frame, self.drift_scale[name])
+
     def parts(self, frame: int) -> list[BodyParts]:
         """Ellipsoids of every person at ``frame``."""
         tr = self.trajectories
@@ -149,6 +166,8 @@ class Scene:
                 cast_shadows(cam, rays, bg, layer, people, self.lighting, cfg.shadow_strength)
             gain = 1.0 + rng.uniform(-cfg.exposure_jitter, cfg.exposure_jitter) \
                 if cfg.exposure_jitter > 0 else 1.0
+            if cfg.light_drift != 0:
+                gain = gain * self.light_gain(frame, cam.name)
             images[cam.name] = finish_image(layer.rgb, gain, cfg.noise_sigma, rng)
             depths[cam.name] = np.where(np.isfinite(layer.depth), layer.depth, 0.0).astype(
                 np.float32)
@@ -177,6 +196,21 @@ class Scene:
             yield self.render(f)
 
 
+def drift_gain(config: SceneConfig, frame: int, scale: float = 1.0) -> np.ndarray:
+    """(3,) RGB light gain of ``frame`` under ``config.light_drift`` times ``scale``.
+
+    The brightness runs along a half cosine, 1 at frame 0 to ``1 + drift`` at the last
+    frame (flat at both ends, monotonic); red and blue part by ``light_tint * drift``
+    relative (warmer light when brightening, cooler when darkening).
+    """
+    drift = config.light_drift * scale
+    if config.frames < 2 or drift == 0:
+        return np.ones(3)
+    s = 0.5 - 0.5 * math.cos(math.pi * frame / (config.frames - 1))
+    tint = config.light_tint * drift * s
+    return (1.0 + drift * s) * np.array([1.0 + tint, 1.0, 1.0 - tint])
+
+
 def generate_scene(config: SceneConfig) -> Scene:
     """Build a scene: cameras, objects, lighting, people and their walk, and each camera's
     empty-site render. Frames are rendered lazily by :meth:`Scene.render` /
@@ -192,10 +226,16 @@ def generate_scene(config: SceneConfig) -> Scene:
     objects = make_objects(config, area, cams, rng(_STREAM_OBJECTS))
     lighting = Lighting.random(rng(_STREAM_LIGHT))
     bodies = make_bodies(config, rng(_STREAM_BODIES))
-    walk = simulate_walk(config, bodies, area, rng(_STREAM_WALK))
+    walkers = int(bodies.group.max()) + 1 if len(bodies) else 0
+    pauses = draw_pauses(config, walkers, rng(_STREAM_PAUSES))
+    walk = simulate_walk(config, bodies, area, rng(_STREAM_WALK), pauses)
+    spread = config.light_spread
+    drift_scale = dict(zip([c.name for c in cams], (1.0 + rng(_STREAM_DRIFT).uniform(
+        -spread, spread, len(cams))).tolist(), strict=True))
     rays = {c.name: camera_rays(c) for c in cams}
     bgs = {c.name: render_background(c, area, objects, lighting, config.wall_margin,
                                      config.wall_height, rays[c.name]) for c in cams}
     log.debug("scene: %d cameras, %d people, %d frames", len(cams), len(bodies), config.frames)
     planes = {k: np.ascontiguousarray(np.moveaxis(d, 2, 0)) for k, (_, d) in rays.items()}
-    return Scene(config, calib, objects, lighting, bodies, walk, bgs, rays, planes)
+    return Scene(config, calib, objects, lighting, bodies, walk, bgs, pauses, drift_scale,
+                 rays, planes)

@@ -120,6 +120,12 @@ def _frames(scene: Scene, progress: bool) -> Iterator[SceneFrame]:
     return it
 
 
+def _standing_span(scene: Scene, person: int) -> list[int] | None:
+    """[first, last] frame (inclusive) of ``person``'s pause, or None if it never stands."""
+    frames = np.flatnonzero(scene.trajectories.standing[:, person])
+    return [int(frames[0]), int(frames[-1])] if frames.size else None
+
+
 def write_scene(out_dir: str | Path, config: SceneConfig | None = None, *,
                 overwrite: bool = False, progress: bool = False) -> SceneSummary:
     """Generate the scene of ``config`` (default :class:`SceneConfig()`) and write it.
@@ -169,6 +175,7 @@ def write_scene(out_dir: str | Path, config: SceneConfig | None = None, *,
         "objects": [{"kind": b.kind, "lo": list(b.lo), "hi": list(b.hi)} for b in scene.objects],
         "people": [{"personID": p, "height": round(float(scene.bodies.height[p]), 4),
                     "group": int(scene.bodies.group[p]),
+                    "standing": _standing_span(scene, p),
                     "views_per_frame": views[:, p].tolist(),
                     "max_views": int(views[:, p].max(initial=0))} for p in range(n)],
         "summary": {"annotated_person_frames": summary.annotated,
