@@ -12,9 +12,11 @@ import pytest
 
 from dchm.calibration import Calibration
 from dchm.cli import main
+from dchm.commands import simulate
 from dchm.geometry import backproject, pixel_grid, pixel_rays, project
 from dchm.imageio import read_depth, read_image, read_label
 from dchm.simulation import (
+    PRESETS,
     SceneConfig,
     SimulationError,
     annotations,
@@ -519,3 +521,24 @@ def test_cold_start_preset_scene_is_hard_but_solvable() -> None:
 def test_bad_cold_start_config_raises(kwargs: dict) -> None:
     with pytest.raises(SimulationError):
         SceneConfig(**kwargs)
+
+
+def test_cli_writes_the_cold_start_preset(tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cold"
+    assert main(["simulate", "--out", str(out), "--preset", "cold-start-tiny", "--frames", "3",
+                 "--light-drift", "0.2", "--no-progress", "--video"]) == 0
+    assert "Wrote 3 frame sets of 6 people" in capsys.readouterr().out
+    meta = json.loads((out / "scene.json").read_text())
+    assert SceneConfig.from_dict(meta["config"]) == replace(COLD_TINY, frames=3,
+                                                            light_drift=0.2)
+    assert sorted(p.name for p in (out / "videos").iterdir()) == [
+        "C1.mkv", "C2.mkv", "C3.mkv", "C4.mkv"]
+    plain = tmp_path / "plain"
+    assert main(["simulate", "--out", str(plain), "--cameras", "2", "--people", "4",
+                 "--frames", "2", "--width", "96", "--height", "64", "--pause-fraction",
+                 "0.5", "--no-progress"]) == 0
+    cfg = SceneConfig.from_dict(json.loads((plain / "scene.json").read_text())["config"])
+    assert cfg == SceneConfig(cameras=2, people=4, frames=2, width=96, height=64,
+                              pause_fraction=0.5)
+    assert tuple(PRESETS) == simulate._PRESETS  # --help lists them without importing numpy
