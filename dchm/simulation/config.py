@@ -7,6 +7,7 @@ frames 0.5 s apart (the public datasets are annotated at 2 fps).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
@@ -211,7 +212,8 @@ class SceneConfig:
             raise bad("wall_margin", "must exceed the camera offset by more than 1 m")
         self._check_cold_start(bad, is_int)
 
-    def _check_cold_start(self, bad: Any, is_int: Any) -> None:
+    def _check_cold_start(self, bad: Callable[[str, str], SimulationError],
+                          is_int: Callable[[Any], bool]) -> None:
         """Validate the pause and lighting-drift fields (see the class docstring)."""
         for name in ("pause_frames", "pause_start"):
             v = getattr(self, name)
@@ -220,16 +222,17 @@ class SceneConfig:
                 raise bad(name, "must be a (min, max) pair of integers with min <= max")
         if self.pause_frames[0] < 1:
             raise bad("pause_frames", "must be at least 1 frame set")
-        if not _finite(self.pause_fraction) or not 0.0 <= self.pause_fraction <= 1.0:
-            raise bad("pause_fraction", "must lie in [0, 1]")
-        if not _finite(self.pause_sway_deg) or not 0.0 <= self.pause_sway_deg <= 30.0:
-            raise bad("pause_sway_deg", "must lie in [0, 30] degrees")
-        if not _finite(self.light_drift) or not -1.0 < self.light_drift <= 1.0:
-            raise bad("light_drift", "must lie in (-1, 1]")
-        if not _finite(self.light_tint) or not 0.0 <= self.light_tint <= 1.0:
-            raise bad("light_tint", "must lie in [0, 1]")
-        if not _finite(self.light_spread) or not 0.0 <= self.light_spread < 1.0:
-            raise bad("light_spread", "must lie in [0, 1)")
+        ranges: tuple[tuple[str, Callable[[float], bool], str], ...] = (
+            ("pause_fraction", lambda v: 0.0 <= v <= 1.0, "[0, 1]"),
+            ("pause_sway_deg", lambda v: 0.0 <= v <= 30.0, "[0, 30] degrees"),
+            ("light_drift", lambda v: -1.0 < v <= 1.0, "(-1, 1]"),
+            ("light_tint", lambda v: 0.0 <= v <= 1.0, "[0, 1]"),
+            ("light_spread", lambda v: 0.0 <= v < 1.0, "[0, 1)"),
+        )
+        for name, inside, where in ranges:
+            v = getattr(self, name)
+            if not _finite(v) or not inside(float(v)):
+                raise bad(name, f"must lie in {where}")
 
     @property
     def visible_threshold(self) -> int:
