@@ -91,6 +91,28 @@ class SegmentationConfig:
         break).
     bg_seed_candidates: that consensus is anchored on at most this many evenly spaced
         frames (frames; more is slower, 12 covers a 25-frame seed).
+    bg_warmup: an online model (no registered background) is ``warming_up`` for its first
+        this many frame sets: it takes a sample from every frame (not every
+        ``bg_sample_every``) and recomputes its median after each (frame sets).
+    bg_trust_frames: a pixel's background is trusted once the pixel has been seen as
+        background (colour within ``fg_threshold`` of the model, not inside a person) in
+        this many frames (frames; the ``trusted`` fraction of the learning state).
+    bg_ready_trust: the state turns ``ready`` after the warm-up once every view has at
+        least this fraction of its pixels trusted (unitless, [0, 1]).
+    bg_max_foreground: an online view whose foreground covers more than this fraction of
+        the image is answered but not learned from (a covered, blanked or grey camera).
+    bg_seed_boxes: the first frame of an online camera is its seed with the person boxes
+        found in it (:mod:`dchm.person_boxes`, the shipped model) filled in from around
+        them, so that people standing in view from the start are foreground at once.
+    bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
+        (0 = no inpainting: the first frame is the seed as it is).
+    bg_ghost_edge_ratio: online models absorb ghosts at once: a foreground blob whose
+        outline is an edge of the background but not of the frame (mean boundary gradient of
+        the frame below this ratio of the background's, :func:`dchm.segmentation.ghost_labels`)
+        is floor the model still holds a departed person on; its pixels are learned from this
+        frame (unitless; 0 = off, ghosts then fade over ``bg_max_masked`` samples).
+    bg_ghost_min_edge: the background's outline must be at least this strong for the ghost
+        test (mean Sobel magnitude of grey levels along the boundary).
     fg_threshold: colour distance ``|I - B|`` (RGB, 0-255 units, after gain correction)
         above which a pixel is a foreground candidate.
     noise_k: the threshold also grows to this many times the frame's median colour distance
@@ -124,6 +146,14 @@ class SegmentationConfig:
     bg_max_masked: int = 15
     bg_seed_tolerance: float = 15.0
     bg_seed_candidates: int = 12
+    bg_warmup: int = 10
+    bg_trust_frames: int = 3
+    bg_ready_trust: float = 0.9
+    bg_max_foreground: float = 0.6
+    bg_seed_boxes: bool = True
+    bg_seed_inpaint: int = 5
+    bg_ghost_edge_ratio: float = 0.6
+    bg_ghost_min_edge: float = 20.0
     fg_threshold: float = 15.0
     noise_k: float = 2.5
     noise_smoothing: float = 0.1
@@ -149,6 +179,16 @@ class SegmentationConfig:
         _num(self, "bg_max_masked", 0, 65535, integer=True)
         _num(self, "bg_seed_tolerance", 0, 442, lo_open=True)
         _num(self, "bg_seed_candidates", 1, 1000, integer=True)
+        _num(self, "bg_warmup", 0, 100000, integer=True)
+        _num(self, "bg_trust_frames", 1, 255, integer=True)
+        _num(self, "bg_ready_trust", 0, 1)
+        _num(self, "bg_max_foreground", 0, 1, lo_open=True)
+        if not isinstance(self.bg_seed_boxes, bool):
+            raise ConfigError(f"SegmentationConfig.bg_seed_boxes: expected a bool, got "
+                              f"{self.bg_seed_boxes!r}")
+        _num(self, "bg_seed_inpaint", 0, 50, integer=True)
+        _num(self, "bg_ghost_edge_ratio", 0, 1)
+        _num(self, "bg_ghost_min_edge", 0, 10000)
         if not isinstance(self.bg_adapt, bool):
             raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "
                               f"{self.bg_adapt!r}")

@@ -43,6 +43,7 @@ __all__ = [
     "decode",
     "merge_boxes",
     "tile_grid",
+    "boxes_mask",
     "CARD_TASK",
     "DEFAULT_CONTRACT",
 ]
@@ -232,6 +233,19 @@ class PersonBoxDetector:
             all_cut.append(cut)
         return merge_boxes(np.concatenate(all_b), np.concatenate(all_s),
                            np.concatenate(all_cut), nms_iou=nms_iou)
+
+
+def boxes_mask(boxes: np.ndarray, shape: tuple[int, int], *, margin: int = 0) -> np.ndarray:
+    """(H, W) bool: the pixels inside any of ``boxes`` ((N, 4) ``x1, y1, x2, y2`` pixel
+    edges), each grown by ``margin`` pixels and clipped to the image."""
+    h, w = shape
+    out = np.zeros((h, w), bool)
+    for x1, y1, x2, y2 in np.asarray(boxes, np.float64).reshape(-1, 4):
+        c0, r0 = max(0, int(np.floor(x1)) - margin), max(0, int(np.floor(y1)) - margin)
+        c1, r1 = min(w, int(np.ceil(x2)) + margin), min(h, int(np.ceil(y2)) + margin)
+        if c1 > c0 and r1 > r0:
+            out[r0:r1, c0:c1] = True
+    return out
 
 
 def tile_grid(image_size: tuple[int, int], grid: tuple[int, int],

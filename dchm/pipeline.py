@@ -74,11 +74,12 @@ from .geometry import ground_depth_map
 from .imageio import shrink_image
 from .localisation import bearing_positions
 from .matching import match_labels
-from .person_boxes import PersonBoxDetector, PersonBoxError, shared_person_boxes
+from .person_boxes import PersonBoxDetector, PersonBoxError, boxes_mask, shared_person_boxes
 from .plausibility import plausible_blobs, view_support
 from .segmentation import (
     BackgroundSegmenter,
     GivenSegmenter,
+    LearningState,
     SegmentationError,
     Segmenter,
     clean_foreground,
@@ -118,13 +119,16 @@ class DetectionResult:
     whose depth the consistency gate replaced by the cardboard depth. masks: the label image per
     view at processing resolution (what the detector segmented). feet: per view, the feet that
     person boxes gave ``masks`` (:class:`~dchm.box_feet.ViewFeet`, processing resolution;
-    empty where the box-feet stage did not run)."""
+    empty where the box-feet stage did not run). learning: the background model's learning
+    state after this frame set (:class:`~dchm.segmentation.LearningState`; ``None`` for
+    segmenters that do not learn)."""
 
     detections: list[Detection]
     timings_ms: dict[str, float]
     masks: dict[str, np.ndarray] = field(default_factory=dict)
     gate_switched: int = 0
     feet: dict[str, ViewFeet] = field(default_factory=dict)
+    learning: LearningState | None = None
 
     def positions(self) -> np.ndarray:
         """(K, 2) float64 detection positions, metres."""
@@ -227,6 +231,9 @@ class Detector:
             # every view's foreground first: it updates the noise floor that decides the
             # morphology (the noisy-footage opening), then the same cleaning for all views
             seg = self.segmenter
+            for cam in self.cameras:
+                if not seg.has_background(cam.name):
+                    seg.seed(cam.name, images[cam.name], self._seed_unknown(images[cam.name]))
             fgs = [seg.foreground(images[cam.name], cam.name) for cam in self.cameras]
             scfg = seg.config
             if self.noisy and scfg.open_radius != self.config.noisy.open_radius:
@@ -248,6 +255,18 @@ class Detector:
                 out.append(np.asarray(self.segmenter.segment(images[cam.name], cam.name),
                                       np.int32))
         return out
+
+    def _seed_unknown(self, image: np.ndarray) -> np.ndarray | None:
+        """(H, W) bool: the person boxes of a first frame (processing resolution), the
+        pixels an online background cannot take from it; ``None`` without
+        ``segmentation.bg_seed_boxes`` or a person detector."""
+        if not self.config.segmentation.bg_seed_boxes or self.config.method != "dchm":
+            return None
+        det = self.person_box_detector()
+        if det is None:
+            return None
+        boxes, _ = det.detect(image, score_threshold=self.config.box_feet.score_threshold)
+        return boxes_mask(boxes, image.shape[:2], margin=2)
 
     def estimate_depth(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
                        depths: Mapping[str, np.ndarray] | None = None,
@@ -293,12 +312,16 @@ class Detector:
     # -- the whole frame set --------------------------------------------------------------
     def detect(self, images: Mapping[str, np.ndarray],
                masks: Mapping[str, np.ndarray] | None = None,
-               depths: Mapping[str, np.ndarray] | None = None) -> DetectionResult:
+               depths: Mapping[str, np.ndarray] | None = None, *,
+               learn: bool = True) -> DetectionResult:
         """Detect people in one synchronised frame set.
 
         images: camera name -> (H, W, 3) uint8 RGB at the calibration's size.
         masks: optional camera name -> (h, w) int labels (replace the segmenter).
         depths: optional camera name -> (h, w) float metres (replace the depth provider).
+        learn: whether a learning background model learns from this frame set (pass
+            ``False`` for a frame set older than one already learned, or a repeat). A
+            camera with no model yet is seeded from it all the same.
 
         Raises :class:`FrameSetError` when the frame set does not fit the calibration.
         """
@@ -325,10 +348,15 @@ class Detector:
                                       min_height=pc.min_height, max_height=pc.max_height,
                                       min_width=pc.min_width, foot_margin=pc.foot_margin)[0]
                       for lab, cam in zip(labels, self.cameras, strict=True)]
-        if own and isinstance(self.segmenter, BackgroundSegmenter):
-            # the background learns the frame, minus the people (selective update)
+        boxes = _BoxCache(self, small)
+        if own and learn and isinstance(self.segmenter, BackgroundSegmenter):
+            # the background learns the frame, minus the people (selective update); where
+            # it has not seen the floor yet, minus the person boxes only
+            seg = self.segmenter
             for lab, cam in zip(labels, self.cameras, strict=True):
-                self.segmenter.observe(small[cam.name], cam.name, lab)
+                people = (boxes_mask(boxes.get(cam.name), lab.shape, margin=2)
+                          if seg.needs_people(cam.name) and boxes.available() else None)
+                seg.observe(small[cam.name], cam.name, lab, people=people)
         tm["segment"] = _ms(t)
         names = self.names
 
@@ -347,12 +375,13 @@ class Detector:
                 dets.sort(key=lambda d: -d.confidence)
             tm["cluster"] = _ms(t)
             tm["total"] = _ms(t_all)
-            return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)))
+            return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)),
+                                   learning=self.learning())
 
         t = time.perf_counter()
         feet = None
         if own and depths is None:
-            cut = self.box_feet(small, labels)
+            cut = self.box_feet(small, labels, boxes)
             if cut is not None:
                 labels, feet = cut
         gate = depths is None and self.gated
@@ -408,7 +437,16 @@ class Detector:
         tm["cluster"] = _ms(t)
         tm["total"] = _ms(t_all)
         return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)), switched,
-                               dict(zip(names, feet, strict=True)) if feet else {})
+                               dict(zip(names, feet, strict=True)) if feet else {},
+                               self.learning())
+
+    def learning(self) -> LearningState | None:
+        """The background model's learning state over this detector's cameras
+        (:class:`~dchm.segmentation.LearningState`); ``None`` for segmenters that do not
+        learn (given masks, YOLO-seg)."""
+        if isinstance(self.segmenter, BackgroundSegmenter):
+            return self.segmenter.learning(self.names)
+        return None
 
     @property
     def gated(self) -> bool:
@@ -442,15 +480,17 @@ class Detector:
                 log.warning("box feet off: %s", exc)
         return self._person_boxes
 
-    def box_feet(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray]
+    def box_feet(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
+                 boxes: _BoxCache | None = None
                  ) -> tuple[list[np.ndarray], list[ViewFeet]] | None:
         """Per camera, the labels with blobs cut per person box and the feet the boxes give
         (:func:`dchm.box_feet.box_feet`), or ``None`` when :attr:`box_feet_on` is false or
-        there is no person detector. ``images`` and ``labels`` at processing resolution."""
+        there is no person detector. ``images`` and ``labels`` at processing resolution;
+        ``boxes``: this frame set's person boxes when already found."""
         if not self.box_feet_on:
             return None
-        det = self.person_box_detector()
-        if det is None:
+        boxes = boxes or _BoxCache(self, images)
+        if not boxes.available():
             return None
         bc = self.config.box_feet
         out_labels, out_feet = [], []
@@ -460,8 +500,7 @@ class Detector:
                 out_labels.append(lab)
                 out_feet.append(ViewFeet())
                 continue
-            boxes, _ = det.detect(images[cam.name], score_threshold=bc.score_threshold)
-            new, vf = box_feet(lab, boxes, core=bc.core, contain=bc.contain,
+            new, vf = box_feet(lab, boxes.get(cam.name), core=bc.core, contain=bc.contain,
                                top_margin=bc.top_margin, bottom_margin=bc.bottom_margin,
                                min_gap=bc.min_gap, foot_shift=bc.foot_shift,
                                separation=bc.split_separation,
@@ -611,6 +650,29 @@ class Detector:
                     continue
             out[i] = True
         return out
+
+
+class _BoxCache:
+    """One frame set's person boxes per camera (processing resolution), found at first need
+    with ``config.box_feet.score_threshold``."""
+
+    def __init__(self, detector: Detector, images: Mapping[str, np.ndarray]) -> None:
+        self._detector, self._images = detector, images
+        self._boxes: dict[str, np.ndarray] = {}
+
+    def available(self) -> bool:
+        """Whether a person detector is there (loaded at first need)."""
+        return self._detector.person_box_detector() is not None
+
+    def get(self, name: str) -> np.ndarray:
+        """(N, 4) float32 ``x1, y1, x2, y2`` boxes of camera ``name``."""
+        if name not in self._boxes:
+            det = self._detector.person_box_detector()
+            assert det is not None
+            self._boxes[name] = det.detect(
+                self._images[name],
+                score_threshold=self._detector.config.box_feet.score_threshold)[0]
+        return self._boxes[name]
 
 
 def _foot_args(feet: list[ViewFeet] | None, j: int) -> dict[str, dict[int, np.ndarray] | None]:

@@ -20,7 +20,7 @@ from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -40,6 +40,9 @@ __all__ = [
     "components",
     "noise_floor",
     "consensus_background",
+    "ghost_labels",
+    "edge_strength",
+    "LearningState",
     "make_segmenter",
 ]
 
@@ -127,6 +130,8 @@ class BackgroundSegmenter:
         self._mog: dict[str, cv2.BackgroundSubtractor] = {}
         self._lock = threading.Lock()    # concurrent frame sets of one scene
         self._noise: dict[str, float] = {}     # running noise floor per camera
+        self._noise_n: dict[str, int] = {}     # frames in it
+        self._trust: dict[str, np.ndarray] = {}     # uint8 (h, w): frames seen as background
         self.fitted: set[str] = set()
 
     # model -----------------------------------------------------------------------------
@@ -145,8 +150,62 @@ class BackgroundSegmenter:
             self._history[name] = deque([arr] * self.config.bg_history,
                                         maxlen=self.config.bg_history)
             self._frames_seen[name] = 0
+            self._trust.pop(name, None)
             self.fitted.add(name)
         return self
+
+    def seed(self, name: str, frame: np.ndarray, unknown: np.ndarray | None = None) -> None:
+        """Start camera ``name``'s online model from its first frame (H, W, 3) uint8 RGB.
+
+        unknown: optional (H, W) bool, the pixels whose background the frame does not show
+        (people found in it, e.g. their person boxes): they are filled in from the pixels
+        around them (OpenCV's Telea inpainting, radius ``bg_seed_inpaint`` pixels) and start
+        untrusted, so a person standing in the first frame is foreground from the start
+        instead of being learned as floor. A camera that already has a model is left alone.
+        """
+        frame = _check_rgb(frame, f"frame {name!r}")
+        with self._lock:
+            if name in self._bg:
+                return
+            cfg = self.config
+            seed = frame
+            trust = np.ones(frame.shape[:2], np.uint8)
+            if unknown is not None and cfg.bg_seed_inpaint > 0:
+                hole = np.asarray(unknown, bool)
+                if hole.shape != frame.shape[:2]:
+                    raise SegmentationError(f"seed {name!r}: unknown mask {hole.shape} does "
+                                            f"not match the frame {frame.shape[:2]}")
+                if hole.any():
+                    seed = cv2.inpaint(frame, hole.astype(np.uint8), cfg.bg_seed_inpaint,
+                                       cv2.INPAINT_TELEA)
+                    trust[hole] = 0
+            self._history[name] = deque([seed], maxlen=cfg.bg_history)
+            self.set_background(name, seed)
+            self._frames_seen[name] = 1
+            self._since_update[name] = 0
+            self._trust[name] = trust
+
+    def learning(self, names: Sequence[str]) -> LearningState:
+        """The learning state of the cameras ``names`` (:class:`LearningState`)."""
+        cfg = self.config
+        with self._lock:
+            trusted: dict[str, float] = {}
+            for n in names:
+                if n in self.fitted:
+                    trusted[n] = 1.0
+                elif n in self._trust:
+                    trusted[n] = float(np.mean(self._trust[n] >= cfg.bg_trust_frames))
+                else:
+                    trusted[n] = 0.0
+            seen = min((self._frames_seen.get(n, 0) for n in names), default=0)
+            online = [n for n in names if n not in self.fitted]
+        if not online:
+            state = "ready" if cfg.bg_adapt else "fixed"
+        elif seen >= cfg.bg_warmup and min(trusted[n] for n in online) >= cfg.bg_ready_trust:
+            state = "ready"
+        else:
+            state = "warming_up"
+        return LearningState(state, int(seen), int(cfg.bg_warmup), trusted)
 
     def set_background(self, name: str, background: np.ndarray) -> None:
         """Replace camera ``name``'s background with a (H, W, 3) RGB image."""
@@ -177,19 +236,95 @@ class BackgroundSegmenter:
         return camera_name not in self.fitted or self.config.bg_adapt
 
     def observe(self, frame: np.ndarray, camera_name: str,
-                foreground: np.ndarray | None = None) -> None:
+                foreground: np.ndarray | None = None, *,
+                people: np.ndarray | None = None) -> None:
         """Feed one frame (H, W, 3) uint8 RGB to camera ``camera_name``'s online model.
 
         foreground: optional (h, w) bool or labels (> 0) of the people found in the frame
         (any size; resized): those pixels, dilated by ``bg_mask_dilation``, take the
         current background's values in the sample, so people are not learned.
+        people: optional (h, w) bool, where people are by another cue than the background
+            model (person boxes): on an online camera's untrusted pixels (not yet seen as
+            background in ``bg_trust_frames`` frames, such as the filled-in first-frame
+            boxes) only these are kept out, so the floor there is learned as soon as nobody
+            stands on it, while trusted pixels keep out all of ``foreground``.
         Frozen (fitted, ``bg_adapt`` off) cameras are left alone.
         """
         if not self.learns(camera_name):
             return
         frame = _check_rgb(frame, f"frame {camera_name!r}")
         with self._lock:
+            if (foreground is not None and camera_name not in self.fitted
+                    and camera_name in self._bg and self.config.bg_method == "median"):
+                foreground = self._online_update(frame, camera_name, foreground, people)
+                if foreground is None:
+                    return
             self._observe(frame, camera_name, foreground)
+
+    def needs_people(self, name: str) -> bool:
+        """Whether camera ``name`` is online with pixels not trusted yet (then the
+        :class:`~dchm.pipeline.Detector` finds person boxes for :meth:`observe`)."""
+        trust = self._trust.get(name)
+        return (name not in self.fitted and trust is not None
+                and bool((trust < self.config.bg_trust_frames).any()))
+
+    def _online_update(self, frame: np.ndarray, name: str, foreground: np.ndarray,
+                       people: np.ndarray | None = None) -> np.ndarray | None:
+        """What an online camera learns before its sample is taken: ghosts are absorbed
+        at once (their pixels written into the model and its whole window), the trust of
+        the pixels seen as background grows. Returns the foreground to keep out of the
+        sample (ghosts removed), or ``None`` when the frame is not to be learned (its
+        foreground covers more than ``bg_max_foreground`` of the view: a covered or
+        blanked camera)."""
+        cfg = self.config
+        lab = np.asarray(foreground)
+        if lab.shape != frame.shape[:2]:
+            lab = cv2.resize(lab.astype(np.int32), (frame.shape[1], frame.shape[0]),
+                             interpolation=cv2.INTER_NEAREST)
+        lab = lab.astype(np.int32, copy=False)
+        fg = lab > 0
+        if fg.mean() > cfg.bg_max_foreground:
+            return None
+        B = self._bg[name]
+        if B.shape != frame.shape:
+            B = shrink_image(B, frame.shape[1], frame.shape[0])
+        grey = _grey(frame)
+        if cfg.bg_ghost_edge_ratio > 0 and fg.any():
+            ghosts = ghost_labels(lab, grey, _grey(B), ratio=cfg.bg_ghost_edge_ratio,
+                                  min_edge=cfg.bg_ghost_min_edge)
+            if ghosts.size:
+                gm = np.isin(lab, ghosts)
+                if cfg.bg_mask_dilation > 0:
+                    gm = cv2.dilate(gm.astype(np.uint8), _disk(cfg.bg_mask_dilation)) > 0
+                gm &= ~(fg & ~np.isin(lab, ghosts))     # not onto the real people beside
+                B = B.copy()
+                B[gm] = frame[gm]
+                self.set_background(name, B)
+                hist = self._history.get(name)
+                if hist is not None:
+                    for i, h in enumerate(hist):
+                        if h.shape == frame.shape:
+                            h = h.copy()
+                            h[gm] = frame[gm]
+                            hist[i] = h
+                lab = np.where(np.isin(lab, ghosts), 0, lab)
+                fg = lab > 0
+        trust = self._trust.get(name)
+        if trust is None or trust.shape != fg.shape:
+            trust = np.ones(fg.shape, np.uint8)
+        keep_out = fg
+        if people is not None:
+            pm = np.asarray(people, bool)
+            if pm.shape != fg.shape:
+                pm = cv2.resize(pm.astype(np.uint8), (fg.shape[1], fg.shape[0]),
+                                interpolation=cv2.INTER_NEAREST) > 0
+            keep_out = np.where(trust < cfg.bg_trust_frames, pm, fg)
+        d = frame.astype(np.float32) - B
+        calm = _chsum(cv2.multiply(d, d)) < cfg.fg_threshold ** 2
+        grow = calm & ~keep_out
+        trust = np.where(grow, np.minimum(trust.astype(np.int16) + 1, 255), trust)
+        self._trust[name] = trust.astype(np.uint8)
+        return keep_out
 
     def _observe(self, frame: np.ndarray, camera_name: str,
                  foreground: np.ndarray | None) -> None:
@@ -211,7 +346,9 @@ class BackgroundSegmenter:
             self.set_background(camera_name, frame)
             self._since_update[camera_name] = -(len(self._since_update) % cfg.bg_update_every)
             return
-        if seen % cfg.bg_sample_every:
+        warming = camera_name not in self.fitted and seen < cfg.bg_warmup
+        every = 1 if warming else cfg.bg_sample_every
+        if seen % every:
             return
         sample = frame
         if hist and hist[-1].shape != frame.shape:
@@ -246,7 +383,7 @@ class BackgroundSegmenter:
                 sample[fg] = np.clip(B[fg], 0, 255).astype(np.uint8)
         hist.append(sample)
         n = self._since_update.get(camera_name, 0) + 1
-        if n >= max(1, cfg.bg_update_every // cfg.bg_sample_every):
+        if warming or n >= max(1, cfg.bg_update_every // cfg.bg_sample_every):
             self.set_background(camera_name, np.median(np.stack(hist), axis=0))
             n = 0
         self._since_update[camera_name] = n
@@ -264,10 +401,15 @@ class BackgroundSegmenter:
             self.observe(image, camera_name)
         h, w = image.shape[:2]
         st = self._stats(camera_name, h, w)
+        seeded_now = camera_name not in self.fitted and self._frames_seen.get(camera_name, 0) <= 1
         level = noise_floor(image, st)
-        if np.isfinite(level):
+        if np.isfinite(level) and not seeded_now:
+            # (a model seeded from this very frame says nothing of the camera's noise); the
+            # first frames are averaged evenly, then the running mean takes over
+            n = self._noise_n.get(camera_name, 0) + 1
+            self._noise_n[camera_name] = n
             old = self._noise.get(camera_name)
-            a = self.config.noise_smoothing
+            a = max(self.config.noise_smoothing, 1.0 / n)
             self._noise[camera_name] = level if old is None else (1.0 - a) * old + a * level
         return foreground_mask(image, st, self.config)
 
@@ -285,6 +427,82 @@ class BackgroundSegmenter:
         if self.auto_observe:
             self.observe(image, camera_name, labels)
         return labels
+
+
+@dataclass(frozen=True)
+class LearningState:
+    """How far a scene's background model has learned its site.
+
+    state: ``"warming_up"`` (an online model that has seen fewer than ``frames_needed``
+        frame sets, or a view with less than ``bg_ready_trust`` of its pixels trusted: its
+        answers may miss people or hold ghosts), ``"ready"``, or ``"fixed"`` (registered
+        backgrounds that do not adapt).
+    frames_seen: frame sets learned from (the fewest over the cameras).
+    frames_needed: ``bg_warmup``.
+    trusted: per camera, the fraction of its pixels whose background has been seen (as
+        background) in at least ``bg_trust_frames`` frames (1.0 for registered backgrounds).
+    """
+
+    state: Literal["warming_up", "ready", "fixed"]
+    frames_seen: int
+    frames_needed: int
+    trusted: dict[str, float]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"state": self.state, "frames_seen": self.frames_seen,
+                "frames_needed": self.frames_needed,
+                "trusted": {k: round(v, 4) for k, v in self.trusted.items()}}
+
+
+def _grey(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) RGB (uint8 or float) -> (H, W) float32 grey."""
+    a = np.asarray(rgb)
+    if a.dtype != np.uint8:
+        a = np.clip(a, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(a, cv2.COLOR_RGB2GRAY).astype(np.float32)
+
+
+def edge_strength(grey: np.ndarray) -> np.ndarray:
+    """(H, W) float32 grey -> (H, W) float32 gradient magnitude (Sobel, 3 x 3)."""
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    return cv2.magnitude(gx, gy)
+
+
+def ghost_labels(labels: np.ndarray, frame_grey: np.ndarray, background_grey: np.ndarray,
+                 *, ratio: float = 0.6, min_edge: float = 20.0) -> np.ndarray:
+    """The blobs of ``labels`` that are ghosts: holes the model's mistakes leave, not people.
+
+    A person's outline is an edge of the frame; a ghost (floor where the background model
+    still holds a person who has since walked off) has its outline in the background image
+    and none in the frame. Per blob, the mean gradient magnitude along its boundary (a 1-px
+    band on each side) is compared: a ghost has ``frame < ratio x max(background, min_edge)``
+    (``min_edge``: Sobel magnitude of grey levels, so that a blob with no outline in either
+    image, such as floor the model filled in wrongly, is a ghost too).
+
+    labels: (H, W) int labels (0 = none). frame_grey, background_grey: (H, W) float32 grey.
+    Returns the ghost label ids, (K,) int32.
+    """
+    lab = np.asarray(labels, np.int32)
+    if not (lab > 0).any():
+        return np.zeros(0, np.int32)
+    k = np.ones((3, 3), np.uint8)
+    grown = cv2.dilate(lab.astype(np.float32), k) .astype(np.int32)
+    inner = cv2.erode(np.where(lab > 0, lab, np.iinfo(np.int32).max).astype(np.float32), k)
+    band_lab = np.where(lab > 0, lab, grown)
+    edge = ((lab > 0) & (inner.astype(np.int64) != lab)) | ((lab == 0) & (grown > 0))
+    ids = band_lab[edge]
+    if ids.size == 0:
+        return np.zeros(0, np.int32)
+    n = int(lab.max()) + 1
+    count = np.bincount(ids, minlength=n).astype(np.float64)
+    ef = np.bincount(ids, weights=edge_strength(frame_grey)[edge], minlength=n)
+    eb = np.bincount(ids, weights=edge_strength(background_grey)[edge], minlength=n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mf, mb = ef / count, eb / count
+    ghost = (count > 0) & (mf < ratio * np.maximum(mb, min_edge))
+    ghost[0] = False
+    return np.nonzero(ghost)[0].astype(np.int32)
 
 
 _ONES3 = np.ones((1, 3), np.float32)
