@@ -10,7 +10,7 @@ is both. The route adds the transport (admission, worker thread, parse and queue
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from .errors import ServiceInputError, UnknownScene
 from .forms import (
@@ -26,6 +26,7 @@ from .forms import (
     parse_model_name,
     split_parts,
 )
+from .learning import LearnRequest, learn_request
 from .runtime import Runtime, run_detector
 from .state import SceneState
 
@@ -43,7 +44,8 @@ __all__ = ["UnknownScene", "DetectRequest", "FrameSetResult", "parse_detect", "r
 class DetectRequest:
     """A ``POST /detect`` body, validated: the scene (or ``None`` for an ad-hoc
     calibration), the calibration and choices that serve it, and the file parts grouped by
-    kind (``images``, ``mask_``, ``depth_``, ``background_``), every header already checked."""
+    kind (``images``, ``mask_``, ``depth_``, ``background_``), every header already checked;
+    learn: its order key and ``learn`` field (:mod:`service.learning`)."""
 
     scene: SceneState | None
     calibration: Calibration
@@ -52,6 +54,7 @@ class DetectRequest:
     method: str
     depth_model: str | None
     groups: dict[str, dict[str, bytes]]
+    learn: LearnRequest = LearnRequest()
 
 
 @dataclass
@@ -59,7 +62,9 @@ class FrameSetResult:
     """detections: the detector's (best first); timings_ms: decode + the detector's stages
     (its ``total`` renamed ``detector_total``); the choices that served it; masks: camera
     name -> the label image the detector segmented (processing resolution), not sent by
-    the route."""
+    the route; learning: the scene's learning state after this frame set (``None`` when its
+    segmenter does not learn); learned / not_learned: whether this frame set was learned
+    from, and why not (:data:`service.learning.NotLearned`)."""
 
     detections: list[Detection]
     timings_ms: dict[str, float]
@@ -70,14 +75,21 @@ class FrameSetResult:
     method: str
     cameras: list[str]
     masks: dict[str, np.ndarray] = field(default_factory=dict)
+    learning: dict[str, Any] | None = None
+    learned: bool = False
+    not_learned: str | None = None
 
 
-def parse_detect(runtime: Runtime, parts: Parts) -> DetectRequest:
+def parse_detect(runtime: Runtime, parts: Parts,
+                 learn: LearnRequest | None = None) -> DetectRequest:
     """Validate a ``POST /detect`` body without decoding any image.
 
+    learn: the frame set's order key and ``learn`` wish (:mod:`service.learning`); default
+    from the body's ``frame_set``, ``timestamp`` and ``learn`` fields.
     Raises :class:`UnknownScene` (404) and :class:`~service.errors.ServiceInputError` (422).
     """
     limits = runtime.settings
+    learn = learn or learn_request(parts)
     scene_id = parts.text("scene")
     cal_text = parts.text("calibration")
     if scene_id and cal_text is not None:
@@ -118,7 +130,7 @@ def parse_detect(runtime: Runtime, parts: Parts) -> DetectRequest:
                                 "'calibration' part")
     groups = split_parts(parts, cal.names, allowed_prefixes=prefixes)
     check_parts(groups, cal, limits, need_masks=seg == "given", need_depths=dep == "oracle")
-    return DetectRequest(state, cal, seg, dep, meth, depth_model, groups)
+    return DetectRequest(state, cal, seg, dep, meth, depth_model, groups, learn)
 
 
 def run_detect(runtime: Runtime, req: DetectRequest) -> FrameSetResult:
@@ -135,7 +147,7 @@ def run_detect(runtime: Runtime, req: DetectRequest) -> FrameSetResult:
                                           depth_model=req.depth_model)
     views = decode_views(groups, cal, limits, factors=prepared.factors)
     out = run_detector(prepared.detector, views.images, views.masks, views.depths,
-                       prepared.lock)
+                       prepared.lock, request=req.learn, order=prepared.order)
     timings = {"decode": round(views.decode_ms, 3)}
     for k, v in out.timings_ms.items():
         timings["detector_total" if k == "total" else k] = round(v, 3)
@@ -143,12 +155,14 @@ def run_detect(runtime: Runtime, req: DetectRequest) -> FrameSetResult:
         detections=out.detections, timings_ms=timings,
         scene=req.scene.scene_id if req.scene else None, model=prepared.model,
         segmenter=req.segmenter, depth=req.depth, method=req.method, cameras=cal.names,
-        masks=out.masks)
+        masks=out.masks, learning=out.learning, learned=out.learned,
+        not_learned=out.not_learned)
 
 
-def detect_parts(runtime: Runtime, parts: Parts) -> FrameSetResult:
+def detect_parts(runtime: Runtime, parts: Parts,
+                 learn: LearnRequest | None = None) -> FrameSetResult:
     """The whole of ``POST /detect`` but the transport: :func:`parse_detect` then
     :func:`run_detect`. The route runs it in a worker thread, and
     :class:`service.replay.LocalBackend` calls it in process, so both give the same answer
-    for the same files."""
-    return run_detect(runtime, parse_detect(runtime, parts))
+    for the same files; a stream passes its own order key as ``learn``."""
+    return run_detect(runtime, parse_detect(runtime, parts, learn))

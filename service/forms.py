@@ -7,7 +7,8 @@ Part names (DESIGN.md "Interfaces people expect"):
 * ``mask_<camera>``: a 16-bit PNG label image (0 = background) for the ``given`` segmenter;
 * ``depth_<camera>``: a 16-bit PNG of z-depth in millimetres for ``oracle`` depth;
 * fields ``scene``, ``calibration`` (JSON, as a field or a file part), ``segmenter``,
-  ``depth``, ``method``, ``config`` (JSON DetectorConfig overrides).
+  ``depth``, ``method``, ``config`` (JSON DetectorConfig overrides), and on ``POST /detect``
+  ``frame_set``, ``timestamp`` and ``learn`` (:mod:`service.learning`).
 
 Every problem raises :class:`~service.runtime.ServiceInputError` with a message naming the
 parts, the cameras and the expected versus received sizes; routes answer it with 422.
@@ -59,7 +60,7 @@ __all__ = [
 ]
 
 RESERVED_FIELDS = ("scene", "calibration", "segmenter", "depth", "method", "config",
-                   "depth_model", "segmentation_model")
+                   "depth_model", "segmentation_model", "frame_set", "timestamp", "learn")
 PREFIXES = ("background_", "mask_", "depth_")
 
 

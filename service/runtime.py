@@ -33,6 +33,7 @@ from dchm.models import ModelNameError, available_models, model_file
 
 from .core.config import Settings
 from .errors import CapacityFull, ServiceInputError, UnknownModel
+from .learning import LearningOrder, LearnRequest, Verdict
 from .state import InMemorySceneStore, SceneState, SceneStore
 from .validation import scene_memory_bytes
 
@@ -52,6 +53,8 @@ __all__ = [
     "reduced_calibration",
     "detector_config",
     "build_detector",
+    "detector_learns",
+    "run_detector",
     "preload_person_boxes",
     "load_model",
 ]
@@ -289,6 +292,13 @@ class DetectionOutput:
     detections: list[Detection]
     timings_ms: dict[str, float]
     masks: dict[str, np.ndarray] = field(default_factory=dict)
+    #: the background model's learning state after this frame set
+    #: (:meth:`dchm.segmentation.LearningState.to_dict`), ``None`` for segmenters that do
+    #: not learn
+    learning: dict[str, Any] | None = None
+    #: whether this frame set was learned from, and why not (:data:`service.learning.NotLearned`)
+    learned: bool = False
+    not_learned: str | None = None
 
 
 def detector_config(config: Mapping[str, Any] | None, *, segmenter: str, depth: str,
@@ -378,25 +388,58 @@ def build_detector(
 def run_detector(detector: Detector, images: Mapping[str, np.ndarray],
                  masks: Mapping[str, np.ndarray] | None,
                  depths: Mapping[str, np.ndarray] | None,
-                 lock: threading.Lock | None = None) -> DetectionOutput:
+                 lock: threading.Lock | None = None, *,
+                 request: LearnRequest | None = None,
+                 order: LearningOrder | None = None) -> DetectionOutput:
     """Call ``detector.detect`` (under ``lock`` if given) and return plain data.
+
+    ``lock`` is the scene's (``None`` when its detector does not learn): the order check of
+    ``request`` against ``order`` (:mod:`service.learning`), the detection and the record
+    of the learned key happen under it as one step. A frame set that is not to be learned
+    from (older, a repeat, ``learn=false``) is detected with ``learn=False``.
 
     A frame set the detector refuses (:class:`dchm.pipeline.FrameSetError`) becomes a
     :class:`ServiceInputError`.
     """
     from dchm.pipeline import FrameSetError
 
+    order = order or LearningOrder()
+    learns = masks is None and detector_learns(detector)
+
+    def call() -> tuple[Any, Verdict]:
+        verdict = order.judge(request, learns=learns)
+        if verdict.learn:
+            res = detector.detect(dict(images), masks=masks, depths=depths)
+            order.commit(request)
+        else:  # (detectors that do not learn need not know the keyword)
+            kw = {"learn": False} if learns else {}
+            res = detector.detect(dict(images), masks=masks, depths=depths, **kw)
+        return res, verdict
+
     try:
         if lock is not None:
             with lock:
-                res = detector.detect(dict(images), masks=masks, depths=depths)
+                res, verdict = call()
         else:
-            res = detector.detect(dict(images), masks=masks, depths=depths)
+            res, verdict = call()
     except FrameSetError as exc:
         raise ServiceInputError(str(exc)) from None
+    state = getattr(res, "learning", None)
     return DetectionOutput(list(res.detections),
                            {str(k): float(v) for k, v in res.timings_ms.items()},
-                           dict(getattr(res, "masks", None) or {}))
+                           dict(getattr(res, "masks", None) or {}),
+                           state.to_dict() if state is not None else None,
+                           verdict.learn, verdict.reason)
+
+
+def detector_learns(detector: Any) -> bool:
+    """Whether ``detector.detect`` learns from the frame sets it is given: a background
+    segmenter with a camera that is online or adapts (``bg_adapt``)."""
+    from dchm.segmentation import BackgroundSegmenter
+
+    seg = getattr(detector, "segmenter", None)
+    return isinstance(seg, BackgroundSegmenter) and any(
+        seg.learns(n) for n in getattr(detector, "names", ()))
 
 
 def calibration_key(calibration: Calibration) -> str:
@@ -462,16 +505,20 @@ class Prepared:
     lock: threading.Lock | None
     revision: int = 0
     model: str | None = None  # the depth model's name when ONNX depth serves it
+    #: the last learned order key per clock (:mod:`service.learning`), used under ``lock``
+    order: LearningOrder = field(default_factory=LearningOrder)
 
 
 def _needs_lock(segmenter: str, depth: str,
-                backgrounds: Mapping[str, np.ndarray] | None) -> bool:
+                backgrounds: Mapping[str, np.ndarray] | None, adapt: bool = True) -> bool:
     """Whether ``detect`` changes the detector's state, so calls must not overlap.
 
-    Only an online background model (background segmenter without frames) learns from
-    every frame set; masks and depths travel with each ``detect`` call.
+    A background segmenter learns from every frame set it is not told to skip: an online
+    one (no registered frames) always, one with registered frames while ``adapt``
+    (``segmentation.bg_adapt``, the default) lets it follow the light. Masks and depths
+    travel with each ``detect`` call; given masks and YOLO-seg learn nothing.
     """
-    return segmenter == "background" and not backgrounds
+    return segmenter == "background" and (not backgrounds or adapt)
 
 
 class Runtime:
@@ -601,7 +648,8 @@ class Runtime:
                 with self._lock:
                     self._memory.pop(memory_key, None)
             raise
-        lock = threading.Lock() if _needs_lock(segmenter, depth, backgrounds) else None
+        adapt = bool(cfg.segmentation.bg_adapt)
+        lock = threading.Lock() if _needs_lock(segmenter, depth, backgrounds, adapt) else None
         return Prepared(det, factors, lock, revision, model.name if model else None)
 
     def _build_scene(self, scene: SceneState, memory_key: str | None = None) -> Prepared:
@@ -642,6 +690,39 @@ class Runtime:
         with self._lock:
             self._detectors[scene.scene_id] = prepared
         return prepared
+
+    def learning_state(self, scene: SceneState) -> dict[str, Any] | None:
+        """The scene's learning state now (:meth:`dchm.segmentation.LearningState.to_dict`)
+        from its prepared detector, or, before one is built, what it starts with
+        (``warming_up`` with 0 frames seen online; ``ready`` / ``fixed`` with registered
+        backgrounds). ``None`` for segmenters that do not learn (given masks, YOLO-seg)."""
+        with self._lock:
+            prepared = self._detectors.get(scene.scene_id)
+        if prepared is not None and prepared.revision == scene.revision:
+            fn = getattr(prepared.detector, "learning", None)
+            state = fn() if callable(fn) else None
+            return state.to_dict() if state is not None else None
+        if scene.segmenter != "background":
+            return None
+        from dchm.config import DetectorConfig
+        from dchm.segmentation import LearningState
+
+        try:
+            seg = DetectorConfig.from_dict(dict(scene.config or {})).segmentation
+        except (TypeError, ValueError):
+            return None
+        names = scene.calibration.names
+        if scene.backgrounds:
+            return LearningState("ready" if seg.bg_adapt else "fixed", 0, int(seg.bg_warmup),
+                                 dict.fromkeys(names, 1.0)).to_dict()
+        return LearningState("warming_up", 0, int(seg.bg_warmup),
+                             dict.fromkeys(names, 0.0)).to_dict()
+
+    def learned_keys(self, scene_id: str) -> dict[str, float]:
+        """Clock -> the last learned order key of the scene's detector (empty before any)."""
+        with self._lock:
+            prepared = self._detectors.get(scene_id)
+        return prepared.order.snapshot() if prepared is not None else {}
 
     def adhoc_detector(self, calibration: Calibration, *, segmenter: str, depth: str,
                        method: str, backgrounds: Mapping[str, np.ndarray] | None,

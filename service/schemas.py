@@ -20,6 +20,8 @@ __all__ = [
     "ReadyResponse",
     "Detection",
     "DetectResponse",
+    "LearningStatus",
+    "SceneLearning",
 ]
 
 
@@ -54,6 +56,31 @@ class QueueStatus(BaseModel):
                          "they hold no slot)")
 
 
+class LearningStatus(BaseModel):
+    """How far a scene's background model has learned its site
+    (:class:`dchm.segmentation.LearningState`; docs/live-learning.md)."""
+
+    state: Literal["warming_up", "ready", "fixed"] = Field(
+        ..., description="warming_up: an online model still learning the empty site (answers "
+        "may miss people or hold ghosts); ready: learned (registered backgrounds that adapt "
+        "to the light are ready at once); fixed: registered backgrounds that do not adapt")
+    frames_seen: int = Field(..., description="frame sets learned from (the fewest over the "
+                             "cameras)")
+    frames_needed: int = Field(..., description="frame sets of the warm-up "
+                               "(segmentation.bg_warmup)")
+    trusted: dict[str, float] = Field(
+        ..., description="per camera, the fraction of its pixels whose background has been "
+        "seen, as background, in at least segmentation.bg_trust_frames frames ([0, 1]; 1 for "
+        "registered backgrounds)")
+
+
+class SceneLearning(BaseModel):
+    """A scene's learning state in ``/health``: small on purpose."""
+
+    state: Literal["warming_up", "ready", "fixed"]
+    frames_seen: int
+
+
 class HealthResponse(BaseModel):
     status: Literal["ok"] = "ok"
     ready: bool = Field(..., description="a detection would be admitted now (a slot is "
@@ -72,6 +99,9 @@ class HealthResponse(BaseModel):
     scenes: int = Field(..., description="registered scenes")
     queue: QueueStatus
     uptime_s: float
+    learning: dict[str, SceneLearning] = Field(
+        default_factory=dict, description="per scene with a background model, its learning "
+        "state and frame sets learned")
     streams: dict[str, Any] | None = Field(
         None, description="running streams: {active, streams: {scene: {state, frame_sets, "
         "skipped, cameras_down: {camera: state}, latency_ms}}}")
@@ -101,6 +131,13 @@ class SceneSummary(BaseModel):
     background: Literal["frames", "online", "none"] = Field(
         ..., description="frames = registered background frames; online = learned from posted "
         "frames; none = the segmenter needs no background")
+    learning: LearningStatus | None = Field(
+        None, description="the background model's learning state now (null for segmenters "
+        "that do not learn)")
+    learned_keys: dict[str, float] = Field(
+        default_factory=dict, description="per order clock (timestamp, frame_set, "
+        "stream:<n>), the key of the frame set learned last; an older or equal one is "
+        "answered, not learned")
 
 
 class Detection(BaseModel):
@@ -128,6 +165,14 @@ class DetectResponse(BaseModel):
     timestamp: float | None = Field(
         None, description="the request's 'timestamp' field (seconds), echoed; else the time "
         "the service received the request (UNIX seconds)")
+    learning: LearningStatus | None = Field(
+        None, description="the scene's learning state after this frame set (null for "
+        "segmenters that do not learn)")
+    learned: bool = Field(False, description="whether this frame set was learned from")
+    not_learned: Literal["older", "repeat", "asked", "not_learning"] | None = Field(
+        None, description="why not: older / repeat = its timestamp (or integer frame_set) is "
+        "below / equal to the last learned one; asked = learn=false; not_learning = the scene "
+        "does not learn (fixed backgrounds, given masks, YOLO-seg)")
 
 
 class SceneList(BaseModel):

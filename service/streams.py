@@ -35,6 +35,7 @@ is in :meth:`StreamSession.status` (``GET /scenes/{id}/streams``, ``/health``).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import re
 import threading
@@ -54,6 +55,7 @@ from dchm.geometry import in_image, project
 from dchm.tracking import Tracker, TrackerConfig
 
 from .forms import Parts
+from .learning import LearnRequest, OrderKey
 from .runtime import Prepared, Runtime, ServiceInputError, run_detector
 from .state import SceneState
 from .stream_metrics import STREAM_STATS
@@ -76,6 +78,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 URL_SCHEMES = ("rtsp", "rtsps", "http", "https")
+_SESSION_IDS = itertools.count(1)  # order clocks of stream sessions (service.learning)
 CameraState = Literal["connecting", "live", "stalled", "reconnecting", "ended", "failed"]
 
 
@@ -486,6 +489,11 @@ class StreamSession:
         self._last_key: float | None = None
         self._t0 = time.monotonic()
         self._subsets: dict[tuple[str, ...], Prepared] = {}
+        #: this session's order clock for the scene's learned state (service.learning):
+        #: frame sets are learned in the session's own order (frame index / stream time)
+        self.clock = f"stream:{next(_SESSION_IDS)}"
+        #: the scene's learning state after the last frame set (LearningState.to_dict())
+        self.learning: dict[str, Any] | None = None
         self._thread = threading.Thread(target=self._run, name=f"dchm-stream-{scene.scene_id}",
                                         daemon=True)
 
@@ -629,12 +637,16 @@ class StreamSession:
         from .detection import detect_parts
 
         t0 = time.perf_counter()
+        # the key _group gave this set (None when called on a set it did not group)
+        learn = (LearnRequest(OrderKey(self.clock, self._last_key))
+                 if self._last_key is not None else None)
         if not fs.missing:
             # Every camera: the request path itself (the frames as lossless PNG parts).
             files = {c: _png(f.image) for c, f in fs.frames.items()}
             encode_ms = (time.perf_counter() - t0) * 1000.0
             res = detect_parts(self.runtime, Parts(fields={"scene": self.scene.scene_id},
-                                                   files=files))
+                                                   files=files), learn)
+            self.learning = res.learning
             return ([_plain(d) for d in res.detections],
                     {"encode": round(encode_ms, 3), **res.timings_ms})
         # Some cameras left out: their subset's detector on the frames as they are (scaled
@@ -649,7 +661,9 @@ class StreamSession:
                 img = cv2.resize(img, (w // f, h // f), interpolation=cv2.INTER_AREA)
             images[c] = img
         prep_ms = (time.perf_counter() - t0) * 1000.0
-        out = run_detector(prepared.detector, images, None, None, prepared.lock)
+        out = run_detector(prepared.detector, images, None, None, prepared.lock,
+                           request=learn, order=prepared.order)
+        self.learning = out.learning
         tm = {"decode": round(prep_ms, 3)}
         tm.update({("detector_total" if k == "total" else k): round(v, 3)
                    for k, v in out.timings_ms.items()})
@@ -685,7 +699,7 @@ class StreamSession:
                                                    self._t0), 6),
                 "cameras": sorted(fs.frames), "missing": fs.missing, "detections": det_out,
                 "tracks": tracks, "timings_ms": timings, "skipped": fs.skipped,
-                "skipped_total": self.skipped}
+                "skipped_total": self.skipped, "learning": self.learning}
 
     # -- the loop -------------------------------------------------------------------------
     def _run(self) -> None:

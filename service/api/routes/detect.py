@@ -5,6 +5,9 @@ Multipart body: one image part per camera, named after it, plus either a ``scene
 ``segmenter``, ``depth``, ``method``, ``depth_model`` and optional ``background_<camera>``
 parts). Optional per-camera ``mask_<camera>`` (16-bit PNG labels; the ``given``
 segmenter) and ``depth_<camera>`` (16-bit PNG, millimetres; ``oracle`` depth) parts.
+Optional fields ``frame_set``, ``timestamp`` (echoed; they order the frame set for the
+scene's learned state) and ``learn`` (``false``: answered, not learned from), see
+:mod:`service.learning`.
 
 The path: route -> :func:`~service.api.deps.read_parts` (the body was read whole by the
 middleware) -> :func:`service.detection.detect_parts` in a worker thread (parse and
@@ -21,6 +24,7 @@ from fastapi import APIRouter, Request
 from ...choices import DEPTHS, METHODS, SEGMENTERS
 from ...detection import detect_parts
 from ...events import pop_frame_set
+from ...learning import learn_request
 from ...schemas import Detection, DetectResponse
 from ..deps import RuntimeDep, read_parts
 from ..errors import error_responses
@@ -48,6 +52,14 @@ _DETECT_BODY: dict[str, Any] = {
                         "depth_model": {"type": "string", "pattern": "^[A-Za-z0-9_-]{1,64}$",
                                         "description": "ad-hoc calibration only: a depth "
                                         "model of the service's model folder, by name"},
+                        "frame_set": {"type": "string", "maxLength": 128, "description":
+                                      "frame set id, echoed; an integer orders the frame "
+                                      "set for learning when no timestamp is sent"},
+                        "timestamp": {"type": "number", "description": "seconds; orders "
+                                      "the frame set for learning (an older or repeated "
+                                      "one is answered, not learned)"},
+                        "learn": {"type": "boolean", "default": True, "description":
+                                  "false: answer without learning from this frame set"},
                     },
                     "additionalProperties": {
                         "type": "string", "format": "binary",
@@ -76,9 +88,10 @@ async def detect(request: Request, runtime: RuntimeDep) -> DetectResponse:
     t0 = time.perf_counter()
     received = time.time()
     parts = await read_parts(request, runtime.settings)
+    learn = learn_request(parts)  # frame_set / timestamp order it (service.learning)
     frame_set, timestamp = pop_frame_set(parts, received)
     parse_ms = (time.perf_counter() - t0) * 1000.0
-    result, queue_ms = await runtime.admission.run(detect_parts, runtime, parts)
+    result, queue_ms = await runtime.admission.run(detect_parts, runtime, parts, learn)
     timings = {"parse": round(parse_ms, 3), "queue": round(queue_ms, 3), **result.timings_ms,
                "total": round((time.perf_counter() - t0) * 1000.0, 3)}
     metrics = getattr(request.app.state, "metrics", None)
@@ -88,4 +101,5 @@ async def detect(request: Request, runtime: RuntimeDep) -> DetectResponse:
         detections=[Detection.model_validate(d) for d in result.detections],
         timings_ms=timings, scene=result.scene, model=result.model,
         segmenter=result.segmenter, depth=result.depth, method=result.method,
-        cameras=result.cameras, frame_set=frame_set, timestamp=timestamp)
+        cameras=result.cameras, frame_set=frame_set, timestamp=timestamp,
+        learning=result.learning, learned=result.learned, not_learned=result.not_learned)

@@ -11,7 +11,15 @@ from fastapi.responses import JSONResponse
 import dchm
 
 from ...metrics import CONTENT_TYPE_LATEST
-from ...schemas import HealthResponse, ModelFolder, ModelSummary, QueueStatus, ReadyResponse
+from ...runtime import Runtime
+from ...schemas import (
+    HealthResponse,
+    ModelFolder,
+    ModelSummary,
+    QueueStatus,
+    ReadyResponse,
+    SceneLearning,
+)
 from ..deps import RuntimeDep
 from ..errors import error_responses
 
@@ -38,11 +46,23 @@ def health(runtime: RuntimeDep, request: Request) -> HealthResponse:
         segmenter_default=runtime.settings.segmenter_default,
         method_default=runtime.settings.method_default,
         scenes=len(runtime.store),
+        learning=_learning(runtime),
         queue=QueueStatus(**runtime.admission.snapshot()),
         uptime_s=round(time.time() - runtime.started, 3),
         streams=streams.summary() if (streams := getattr(request.app.state, "streams",
                                                          None)) else None,
     )
+
+
+def _learning(runtime: Runtime) -> dict[str, SceneLearning]:
+    """Per scene with a background model: its state and frame sets learned."""
+    out: dict[str, SceneLearning] = {}
+    for sid in runtime.store.ids():
+        scene = runtime.store.get(sid)
+        st = runtime.learning_state(scene) if scene is not None else None
+        if st is not None:
+            out[sid] = SceneLearning(state=st["state"], frames_seen=st["frames_seen"])
+    return out
 
 
 @router.get("/ready", response_model=ReadyResponse, summary="Readiness: a slot is free",

@@ -101,7 +101,9 @@ _PUT_BODY: dict[str, Any] = {
 }
 
 
-def scene_summary(state: SceneState) -> SceneSummary:
+def scene_summary(state: SceneState, runtime: Runtime | None = None) -> SceneSummary:
+    """The scene as ``GET /scenes/{id}`` shows it; with ``runtime``, its learning state now
+    and the order keys learned last (:mod:`service.learning`)."""
     bgs = state.backgrounds or {}
     if bgs:
         background = "frames"
@@ -120,6 +122,8 @@ def scene_summary(state: SceneState) -> SceneSummary:
         segmenter=state.segmenter, depth=state.depth, method=state.method,
         depth_model=state.depth_model, segmentation_model=state.segmentation_model,
         config=dict(state.config), background=background,
+        learning=runtime.learning_state(state) if runtime is not None else None,
+        learned_keys=runtime.learned_keys(state.scene_id) if runtime is not None else {},
     )
 
 
@@ -206,17 +210,17 @@ async def put_scene(scene_id: SceneId, request: Request, response: Response,
         (stored, existed), _ = await runtime.admission.run(
             lambda: _register(scene_id, runtime, parts=parts))
     response.status_code = 200 if existed else 201
-    return scene_summary(stored)
+    return scene_summary(stored, runtime)
 
 
 @router.get("/{scene_id}", response_model=SceneSummary, responses=error_responses(401, 404),
-            summary="A registered scene's summary")
-def get_scene(scene_id: SceneId, store: StoreDep) -> SceneSummary:
-    state = store.get(scene_id)
+            summary="A registered scene's summary and learning state")
+def get_scene(scene_id: SceneId, runtime: RuntimeDep) -> SceneSummary:
+    state = runtime.store.get(scene_id)
     if state is None:
         raise HTTPException(404, f"unknown scene {scene_id!r}; register it with PUT "
                                  "/scenes/{id}")
-    return scene_summary(state)
+    return scene_summary(state, runtime)
 
 
 @router.delete("/{scene_id}", response_model=SceneSummary,
