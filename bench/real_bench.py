@@ -6,7 +6,9 @@ held-out synthetic scene, with errors split by cause and pictures of the worst f
                                [--plots-dir out/real_bench]
 
 Every row is one :func:`service.replay.replay` through :class:`service.replay.LocalBackend`
-with ``ReplayOptions(depth=..., method=..., split=..., background="auto")``, so its figures
+with ``ReplayOptions(depth=..., method=..., split=..., background=batch_background(ds))``
+(the dataset's ``background/`` folder, else the batch consensus of its frames: ``dchm replay
+--background median``; the live default ``auto`` would learn online instead), so its figures
 equal what ``dchm replay --local`` prints for the same choices, and the detector's settings
 are whatever ``dchm.config.DetectorConfig()`` holds at run time (``--config`` overrides,
 as ``dchm replay --config`` does; the bench fixes none).
@@ -130,11 +132,11 @@ def run_row(ds: Dataset, split: str, row: Row, model: Any, config: dict, plots: 
     """One row: a replay of ``split`` through the local backend (diagnosis pictures of its
     ``worst`` frames and a BEV of all frames in ``plots``); its record."""
     from service.core.config import Settings
-    from service.replay import LocalBackend, ReplayOptions, replay
+    from service.replay import LocalBackend, ReplayOptions, batch_background, replay
 
     opts = ReplayOptions(split=split, depth=row.depth, method=row.method,  # type: ignore[arg-type]
-                         background="auto", config=config, progress=False, plots=plots,
-                         plot_frames=0, diagnosis=worst)
+                         background=batch_background(ds), config=config, progress=False,
+                         plots=plots, plot_frames=0, diagnosis=worst)
     t0 = time.perf_counter()
     res = replay(ds, LocalBackend(model, Settings(no_model=True)), opts)
     wall = time.perf_counter() - t0

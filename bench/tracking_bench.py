@@ -6,7 +6,8 @@
 
 Two sites, each run through the detector with its defaults (the service's replay path,
 ``service.replay.LocalBackend``, the shipped ONNX model when there is one, background
-segmentation from the dataset's background/ folder or the per-camera consensus of its frames),
+segmentation from the dataset's background/ folder or the per-camera consensus of its frames:
+``service.replay.batch_background``, named so, since the replay's default became online),
 then :class:`dchm.tracking.Tracker` with its default :class:`~dchm.tracking.TrackerConfig`:
 
 * a synthetic scene (4 cameras; the generator knows every identity: ``personID``), also
@@ -67,7 +68,7 @@ def detect_frames(ds: Dataset, frames: list[int], scene_id: str) -> tuple[list[n
                                                                           float]:
     """The detector's defaults through the replay path; per frame (N, 2) positions."""
     from service.core.config import find_shipped_model
-    from service.replay import LocalBackend, ReplayOptions, replay
+    from service.replay import LocalBackend, ReplayOptions, batch_background, replay
     from service.runtime import load_model
 
     path = find_shipped_model()
@@ -75,6 +76,7 @@ def detect_frames(ds: Dataset, frames: list[int], scene_id: str) -> tuple[list[n
     everything = ds.split("all")
     # Replay the prefix of the dataset's frames that holds the wanted ones.
     opts = ReplayOptions(split="all", scene_id=scene_id, progress=False,
+                         background=batch_background(ds),
                          max_frames=everything.index(frames[-1]) + 1)
     t0 = time.perf_counter()
     res = replay(ds, LocalBackend(model), opts)

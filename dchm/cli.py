@@ -17,6 +17,7 @@ from collections.abc import Sequence
 COMMANDS: dict[str, str] = {
     "simulate": "dchm.commands.simulate",
     "evaluate": "dchm.commands.evaluate",
+    "background": "dchm.commands.background",
     "serve": "service.commands.serve",
     "replay": "service.commands.replay",
     "demo": "service.commands.demo",

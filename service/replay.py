@@ -55,6 +55,7 @@ __all__ = [
     "LocalBackend",
     "footage_backgrounds",
     "scene_backgrounds",
+    "batch_background",
     "gt_views",
     "diagnosis_plot",
     "replay",
@@ -78,10 +79,12 @@ class ReplayOptions:
     depth: ``"onnx"``, ``"cardboard"`` or ``"oracle"`` (the dataset's GT depth); ``None`` =
         the service's default.
     method: ``"dchm"`` or ``"footpoint"``.
-    background: ``"dataset"`` (the ``background/`` folder), ``"median"`` (the per-camera consensus,
-        :func:`footage_backgrounds`,
-        of up to ``median_frames`` frames of the dataset), ``"online"`` (none sent: the
-        service learns it), ``"auto"`` (dataset if present, else median).
+    background: ``"dataset"`` (the ``background/`` folder), ``"median"`` (the per-camera
+        consensus, :func:`footage_backgrounds`, of up to ``median_frames`` frames of the
+        dataset: a batch background that looks at the whole split first, what the benches
+        name when they mean it), ``"online"`` (none sent: the scene learns it from the first
+        replayed frame set on, as a live scene does), ``"auto"`` (dataset if present, else
+        online).
     scene_id: scene id to register; default from the dataset folder name.
     config: DetectorConfig overrides (nested JSON).
     plots: folder for plots (``None`` = no plots); plot_frames: how many single-frame BEV
@@ -247,7 +250,8 @@ class HttpBackend:
     def detect(self, scene_id: str, ds: Dataset, frame: int, options: ReplayOptions
                ) -> tuple[list[dict[str, Any]], dict[str, float]]:
         files = frame_files(ds, frame, options)
-        resp = self._call("POST", "/detect", data={"scene": scene_id}, files=files)
+        resp = self._call("POST", "/detect", data={"scene": scene_id, "frame_set": str(frame)},
+                          files=files)
         if resp.status_code == 503:  # busy: wait as told; replay's loop retries
             time.sleep(min(30.0, float(resp.headers.get("retry-after", "1") or 1)))
         if resp.status_code != 200:
@@ -297,7 +301,7 @@ class LocalBackend:
 
         self.last_masks = None
         t0 = time.perf_counter()
-        parts = Parts(fields={"scene": scene_id},
+        parts = Parts(fields={"scene": scene_id, "frame_set": str(frame)},
                       files={name: data for name, (_, data, _) in frame_files(ds, frame, options)})
         res = detect_parts(self.runtime, parts)
         self.last_masks = dict(res.masks) or None
@@ -307,41 +311,27 @@ class LocalBackend:
 
 def footage_backgrounds(ds: Dataset, frames: list[int], max_frames: int = 25,
                         config: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
-    """Per-camera empty site from up to ``max_frames`` evenly spaced frames: per pixel the
-    colour most of them agree on (:func:`dchm.segmentation.consensus_background`, with the
-    tolerance ``segmentation.bg_seed_tolerance`` and the processing size
-    ``fusion.max_side`` of the DetectorConfig overrides ``config``, as the scene will run;
-    overrides that do not parse leave the defaults, and registration reports them).
+    """Per-camera empty site from up to ``max_frames`` evenly spaced ``frames`` of ``ds``:
+    :func:`dchm.backgrounds.backgrounds_from_footage` (the colour most of them agree on,
+    with the tolerance and processing size of the DetectorConfig overrides ``config``, as
+    the scene will run; overrides that do not parse leave the defaults, and registration
+    reports them). Returns camera name -> (H, W, 3) uint8 RGB; :class:`ReplayError` when
+    there are no frames."""
+    from dchm.backgrounds import BackgroundError, backgrounds_from_footage
 
-    Returns camera name -> (H, W, 3) uint8 RGB. People who move between the frames vanish;
-    the floor only needs to be the most common colour at each pixel, not the majority.
-    """
-    from dchm.config import ConfigError, DetectorConfig
-    from dchm.imageio import read_image
-    from dchm.segmentation import consensus_background
-
-    if not frames:
-        raise ReplayError(f"{ds.root}: no frames to take a background from")
     try:
-        cfg = DetectorConfig.from_dict(config)
-    except (ConfigError, TypeError, ValueError):
-        cfg = DetectorConfig()
-    idx = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).astype(int))
-    pick = [frames[i] for i in idx]
-    out: dict[str, np.ndarray] = {}
-    for name in ds.calibration.names:
-        stack = np.stack([read_image(ds.image_path(name, f)) for f in pick])
-        out[name] = consensus_background(stack, cfg.segmentation.bg_seed_tolerance,
-                                         max_candidates=cfg.segmentation.bg_seed_candidates,
-                                         work_side=cfg.fusion.max_side)
-    return out
+        return backgrounds_from_footage(ds, frames=frames, max_frames=max_frames,
+                                        config=config)
+    except BackgroundError as exc:
+        raise ReplayError(str(exc)) from None
 
 
 def scene_backgrounds(ds: Dataset, source: BackgroundSource, max_frames: int = 25,
                       config: Mapping[str, Any] | None = None
                       ) -> dict[str, np.ndarray] | None:
-    """The background frames to register for ``source`` (``None`` for ``online``);
-    ``config``: the scene's DetectorConfig overrides (:func:`footage_backgrounds`)."""
+    """The background frames to register for ``source`` (``None``: learned online);
+    ``auto`` = the dataset's ``background/`` folder when it has one, else online; ``median``
+    = :func:`footage_backgrounds`; ``config``: the scene's DetectorConfig overrides."""
     if source == "online":
         return None
     if source in ("dataset", "auto"):
@@ -350,7 +340,16 @@ def scene_backgrounds(ds: Dataset, source: BackgroundSource, max_frames: int = 2
             return bgs
         if source == "dataset":
             raise ReplayError(f"{ds.root}: --background dataset needs a background/ folder")
+        return None
     return footage_backgrounds(ds, ds.frames, max_frames, config)
+
+
+def batch_background(ds: Dataset) -> BackgroundSource:
+    """The batch choice for ``ds``: ``"dataset"`` when it has a ``background/`` folder,
+    else ``"median"`` (the consensus of its frames). What ``auto`` meant before it became
+    the live choice (online without the folder); the benches name it so that their rows
+    keep the background they were taken with."""
+    return "dataset" if (Path(ds.root) / "background").is_dir() else "median"
 
 
 def default_scene_id(ds: Dataset) -> str:

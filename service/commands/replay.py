@@ -30,9 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=METHODS, default="dchm")
     p.add_argument("--background", choices=["auto", "dataset", "median", "online"],
                    default="auto", help="background frames to register: the dataset's "
-                   "background/ folder, the per-camera consensus of its frames (the colour most "
-                   "frames agree on), none (online), or "
-                   "auto = dataset if present else median")
+                   "background/ folder; median = the per-camera consensus of its frames (the "
+                   "colour most frames agree on, a batch background over the whole split); "
+                   "online = none, learned from the first replayed frame set on, as a live "
+                   "scene does; auto (default) = dataset if present, else online")
     p.add_argument("--config", default=None, help="DetectorConfig overrides, JSON")
     p.add_argument("--model", default=None, help="ONNX depth model for --local (default: the "
                    "shipped one)")

@@ -4,7 +4,8 @@
     dchm run --calibration cal.json --sources sources.json [--scene ID] [--tracks T.txt]
 
 The site (calibration, background frames) comes from a dataset folder (its
-``calibration.json`` and ``background/`` folder, else the per-camera consensus of its frames)
+``calibration.json`` and ``background/`` folder; without the folder the background is
+learned online from the first frame set, as ``dchm replay``'s default ``auto`` does)
 or from ``--calibration`` (the background model is then learned online). The stream runs in
 this process, through the same code as the service's ``POST /scenes/{id}/streams``; a
 progress line on stderr says frame sets done, skipped, people, tracks, latency and any
