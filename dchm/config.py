@@ -104,15 +104,18 @@ class SegmentationConfig:
     bg_seed_boxes: the first frame of an online camera is its seed with the person boxes
         found in it (:mod:`dchm.person_boxes`, the shipped model) filled in from around
         them, so that people standing in view from the start are foreground at once.
+    bg_box_margin: on an online camera, when the frame's person boxes are known, only the
+        foreground within this many pixels of a box is kept out of the sample (pixels at
+        processing resolution): foreground far from every person, such as light on a glass
+        wall merged with a passer-by's blob, is learned.
     bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
         (0 = no inpainting: the first frame is the seed as it is).
-    bg_ghost_edge_ratio: online models absorb ghosts at once: a foreground blob whose
-        outline is an edge of the background but not of the frame (mean boundary gradient of
-        the frame below this ratio of the background's, :func:`dchm.segmentation.ghost_labels`)
-        is floor the model still holds a departed person on; its pixels are learned from this
-        frame (unitless; 0 = off, ghosts then fade over ``bg_max_masked`` samples).
-    bg_ghost_min_edge: the background's outline must be at least this strong for the ghost
-        test (mean Sobel magnitude of grey levels along the boundary).
+    bg_ghost_min_edge: online models absorb ghosts at once: a foreground blob whose outline
+        is not a new edge of the frame (mean of ``max(0, |grad frame| - |grad background|)``
+        along its boundary below this, Sobel magnitude of grey levels;
+        :func:`dchm.segmentation.ghost_labels`) is floor the model still holds a departed
+        person on, changed light or a wrong guess; its pixels are learned from this frame
+        at once (0 = off: such blobs then fade over ``bg_max_masked`` samples).
     fg_threshold: colour distance ``|I - B|`` (RGB, 0-255 units, after gain correction)
         above which a pixel is a foreground candidate.
     noise_k: the threshold also grows to this many times the frame's median colour distance
@@ -152,8 +155,8 @@ class SegmentationConfig:
     bg_max_foreground: float = 0.6
     bg_seed_boxes: bool = True
     bg_seed_inpaint: int = 5
-    bg_ghost_edge_ratio: float = 0.6
-    bg_ghost_min_edge: float = 20.0
+    bg_box_margin: int = 8
+    bg_ghost_min_edge: float = 12.0
     fg_threshold: float = 15.0
     noise_k: float = 2.5
     noise_smoothing: float = 0.1
@@ -187,7 +190,7 @@ class SegmentationConfig:
             raise ConfigError(f"SegmentationConfig.bg_seed_boxes: expected a bool, got "
                               f"{self.bg_seed_boxes!r}")
         _num(self, "bg_seed_inpaint", 0, 50, integer=True)
-        _num(self, "bg_ghost_edge_ratio", 0, 1)
+        _num(self, "bg_box_margin", 0, 1000, integer=True)
         _num(self, "bg_ghost_min_edge", 0, 10000)
         if not isinstance(self.bg_adapt, bool):
             raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "

@@ -354,8 +354,10 @@ class Detector:
             # it has not seen the floor yet, minus the person boxes only
             seg = self.segmenter
             for lab, cam in zip(labels, self.cameras, strict=True):
+                want = seg.needs_people(cam.name) or (self.box_feet_on and seg.learns_online(
+                    cam.name))
                 people = (boxes_mask(boxes.get(cam.name), lab.shape, margin=2)
-                          if seg.needs_people(cam.name) and boxes.available() else None)
+                          if want and boxes.available() else None)
                 seg.observe(small[cam.name], cam.name, lab, people=people)
         tm["segment"] = _ms(t)
         names = self.names

@@ -132,6 +132,7 @@ class BackgroundSegmenter:
         self._noise: dict[str, float] = {}     # running noise floor per camera
         self._noise_n: dict[str, int] = {}     # frames in it
         self._trust: dict[str, np.ndarray] = {}     # uint8 (h, w): frames seen as background
+        self._kept: dict[str, deque[np.ndarray]] = {}   # online: bool (h, w) per sample
         self.fitted: set[str] = set()
 
     # model -----------------------------------------------------------------------------
@@ -180,6 +181,7 @@ class BackgroundSegmenter:
                                        cv2.INPAINT_TELEA)
                     trust[hole] = 0
             self._history[name] = deque([seed], maxlen=cfg.bg_history)
+            self._kept[name] = deque([trust == 0], maxlen=cfg.bg_history)
             self.set_background(name, seed)
             self._frames_seen[name] = 1
             self._since_update[name] = 0
@@ -247,7 +249,9 @@ class BackgroundSegmenter:
             model (person boxes): on an online camera's untrusted pixels (not yet seen as
             background in ``bg_trust_frames`` frames, such as the filled-in first-frame
             boxes) only these are kept out, so the floor there is learned as soon as nobody
-            stands on it, while trusted pixels keep out all of ``foreground``.
+            stands on it; elsewhere the foreground within ``bg_box_margin`` pixels of them
+            (foreground far from every person box, such as light on a glass wall, is
+            learned).
         Frozen (fitted, ``bg_adapt`` off) cameras are left alone.
         """
         if not self.learns(camera_name):
@@ -260,6 +264,10 @@ class BackgroundSegmenter:
                 if foreground is None:
                     return
             self._observe(frame, camera_name, foreground)
+
+    def learns_online(self, name: str) -> bool:
+        """Whether camera ``name`` has an online model (no registered background)."""
+        return name not in self.fitted
 
     def needs_people(self, name: str) -> bool:
         """Whether camera ``name`` is online with pixels not trusted yet (then the
@@ -289,9 +297,8 @@ class BackgroundSegmenter:
         if B.shape != frame.shape:
             B = shrink_image(B, frame.shape[1], frame.shape[0])
         grey = _grey(frame)
-        if cfg.bg_ghost_edge_ratio > 0 and fg.any():
-            ghosts = ghost_labels(lab, grey, _grey(B), ratio=cfg.bg_ghost_edge_ratio,
-                                  min_edge=cfg.bg_ghost_min_edge)
+        if cfg.bg_ghost_min_edge > 0 and fg.any():
+            ghosts = ghost_labels(lab, grey, _grey(B), min_edge=cfg.bg_ghost_min_edge)
             if ghosts.size:
                 gm = np.isin(lab, ghosts)
                 if cfg.bg_mask_dilation > 0:
@@ -301,12 +308,16 @@ class BackgroundSegmenter:
                 B[gm] = frame[gm]
                 self.set_background(name, B)
                 hist = self._history.get(name)
+                kept = self._kept.get(name)
                 if hist is not None:
                     for i, h in enumerate(hist):
                         if h.shape == frame.shape:
                             h = h.copy()
                             h[gm] = frame[gm]
                             hist[i] = h
+                            if kept is not None and i < len(kept) and \
+                                    kept[i].shape == gm.shape:
+                                kept[i] = kept[i] & ~gm
                 lab = np.where(np.isin(lab, ghosts), 0, lab)
                 fg = lab > 0
         trust = self._trust.get(name)
@@ -318,7 +329,10 @@ class BackgroundSegmenter:
             if pm.shape != fg.shape:
                 pm = cv2.resize(pm.astype(np.uint8), (fg.shape[1], fg.shape[0]),
                                 interpolation=cv2.INTER_NEAREST) > 0
-            keep_out = np.where(trust < cfg.bg_trust_frames, pm, fg)
+            near = pm
+            if cfg.bg_box_margin > 0 and pm.any():
+                near = cv2.dilate(pm.astype(np.uint8), _disk(cfg.bg_box_margin)) > 0
+            keep_out = np.where(trust < cfg.bg_trust_frames, pm, fg & near)
         d = frame.astype(np.float32) - B
         calm = _chsum(cv2.multiply(d, d)) < cfg.fg_threshold ** 2
         grow = calm & ~keep_out
@@ -375,16 +389,35 @@ class BackgroundSegmenter:
             run = np.where(fg, np.minimum(run + 1, 65535), 0).astype(np.uint16)
             self._masked_run[camera_name] = run
             fg &= run <= cfg.bg_max_masked
-            if fg.any():
+            if fg.any() and camera_name in self.fitted:
                 B = self._bg[camera_name]
                 if B.shape != frame.shape:
                     B = shrink_image(B, frame.shape[1], frame.shape[0])
                 sample = frame.copy()
                 sample[fg] = np.clip(B[fg], 0, 255).astype(np.uint8)
+            kept_out = fg
+        else:
+            kept_out = np.zeros(frame.shape[:2], bool)
+        online = camera_name not in self.fitted
+        if online:
+            # an online window keeps its samples whole with what was kept out of each: the
+            # median is taken over the pixels each sample saw, so floor seen once between
+            # passers-by counts at once instead of fighting the old guess for half a window
+            kept = self._kept.get(camera_name)
+            if kept is None or len(kept) != len(hist) or (
+                    kept and kept[-1].shape != kept_out.shape):
+                kept = deque([np.zeros(kept_out.shape, bool) for _ in hist],
+                             maxlen=cfg.bg_history)
+            kept.append(kept_out)
+            self._kept[camera_name] = kept
         hist.append(sample)
         n = self._since_update.get(camera_name, 0) + 1
         if warming or n >= max(1, cfg.bg_update_every // cfg.bg_sample_every):
-            self.set_background(camera_name, np.median(np.stack(hist), axis=0))
+            if online:
+                self.set_background(camera_name, masked_median(
+                    list(hist), list(self._kept[camera_name]), self._bg[camera_name]))
+            else:
+                self.set_background(camera_name, np.median(np.stack(hist), axis=0))
             n = 0
         self._since_update[camera_name] = n
 
@@ -454,6 +487,34 @@ class LearningState:
                 "trusted": {k: round(v, 4) for k, v in self.trusted.items()}}
 
 
+_BIG = np.float32(1e6)
+
+
+def masked_median(samples: Sequence[np.ndarray], kept_out: Sequence[np.ndarray],
+                  fallback: np.ndarray) -> np.ndarray:
+    """Per-pixel median of ``samples`` over the samples that saw each pixel.
+
+    samples: T x (H, W, 3) uint8 RGB; kept_out: T x (H, W) bool, the pixels each sample did
+    not see (people). A pixel no sample saw keeps ``fallback`` ((H, W, 3) float). The kept-out
+    values are replaced by +-1e6 in turn along time, so they cancel in one ``np.median``
+    (with an odd count the result is off by half a rank). Returns (H, W, 3) float32.
+    """
+    S = np.stack(samples).astype(np.float32)
+    M = np.stack(kept_out)
+    if not M.any():
+        return np.median(S, axis=0)
+    sign = np.where(np.cumsum(M, axis=0, dtype=np.int32) % 2 == 1, _BIG, -_BIG)
+    S = np.where(M[..., None], sign[..., None], S)
+    med = np.median(S, axis=0)
+    unseen = M.all(axis=0)
+    if unseen.any():
+        fb = np.asarray(fallback, np.float32)
+        if fb.shape != med.shape:
+            fb = shrink_image(fb, med.shape[1], med.shape[0])
+        med[unseen] = fb[unseen]
+    return np.clip(med, 0, 255)
+
+
 def _grey(rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) RGB (uint8 or float) -> (H, W) float32 grey."""
     a = np.asarray(rgb)
@@ -470,15 +531,17 @@ def edge_strength(grey: np.ndarray) -> np.ndarray:
 
 
 def ghost_labels(labels: np.ndarray, frame_grey: np.ndarray, background_grey: np.ndarray,
-                 *, ratio: float = 0.6, min_edge: float = 20.0) -> np.ndarray:
-    """The blobs of ``labels`` that are ghosts: holes the model's mistakes leave, not people.
+                 *, min_edge: float = 12.0) -> np.ndarray:
+    """The blobs of ``labels`` that are not people but mistakes of the background model.
 
-    A person's outline is an edge of the frame; a ghost (floor where the background model
-    still holds a person who has since walked off) has its outline in the background image
-    and none in the frame. Per blob, the mean gradient magnitude along its boundary (a 1-px
-    band on each side) is compared: a ghost has ``frame < ratio x max(background, min_edge)``
-    (``min_edge``: Sobel magnitude of grey levels, so that a blob with no outline in either
-    image, such as floor the model filled in wrongly, is a ghost too).
+    A person's outline is a new edge: the frame has it and the background has not. A ghost
+    (floor where the model still holds a person who has since walked off) has its outline in
+    the background and none in the frame; a patch of changed light, a filled-in floor the
+    model guessed wrong or a reflection keeps the background's own texture. Per blob, the
+    mean over its boundary (a 1-px band on each side) of ``max(0, |grad frame| - |grad
+    background|)`` (Sobel magnitude, grey levels) is its new-outline strength; a blob below
+    ``min_edge`` is a ghost. On terrace-dev's cold start (online from frame 2000) 12 caught
+    half of the blob area outside every annotated person's box and 0.14 % of the area inside.
 
     labels: (H, W) int labels (0 = none). frame_grey, background_grey: (H, W) float32 grey.
     Returns the ghost label ids, (K,) int32.
@@ -487,7 +550,7 @@ def ghost_labels(labels: np.ndarray, frame_grey: np.ndarray, background_grey: np
     if not (lab > 0).any():
         return np.zeros(0, np.int32)
     k = np.ones((3, 3), np.uint8)
-    grown = cv2.dilate(lab.astype(np.float32), k) .astype(np.int32)
+    grown = cv2.dilate(lab.astype(np.float32), k).astype(np.int32)
     inner = cv2.erode(np.where(lab > 0, lab, np.iinfo(np.int32).max).astype(np.float32), k)
     band_lab = np.where(lab > 0, lab, grown)
     edge = ((lab > 0) & (inner.astype(np.int64) != lab)) | ((lab == 0) & (grown > 0))
@@ -495,12 +558,10 @@ def ghost_labels(labels: np.ndarray, frame_grey: np.ndarray, background_grey: np
     if ids.size == 0:
         return np.zeros(0, np.int32)
     n = int(lab.max()) + 1
+    new = np.maximum(edge_strength(frame_grey) - edge_strength(background_grey), 0.0)
     count = np.bincount(ids, minlength=n).astype(np.float64)
-    ef = np.bincount(ids, weights=edge_strength(frame_grey)[edge], minlength=n)
-    eb = np.bincount(ids, weights=edge_strength(background_grey)[edge], minlength=n)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mf, mb = ef / count, eb / count
-    ghost = (count > 0) & (mf < ratio * np.maximum(mb, min_edge))
+    total = np.bincount(ids, weights=new[edge], minlength=n)
+    ghost = (count > 0) & (total < min_edge * count)
     ghost[0] = False
     return np.nonzero(ghost)[0].astype(np.int32)
 
