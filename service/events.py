@@ -85,8 +85,7 @@ def pop_frame_set(parts: Any, received: float) -> tuple[str | None, float]:
     body (:class:`service.forms.Parts`): ``(frame_set, timestamp)`` to echo, the timestamp
     defaulting to ``received`` (UNIX seconds). Raises ``ServiceInputError`` (422) for a
     frame set id over 128 characters or a timestamp that is not a finite number."""
-    import math
-
+    from .learning import parse_timestamp
     from .runtime import ServiceInputError
 
     fs, ts = parts.text("frame_set"), parts.text("timestamp")
@@ -97,13 +96,7 @@ def pop_frame_set(parts: Any, received: float) -> tuple[str | None, float]:
         raise ServiceInputError("field 'frame_set': at most 128 characters")
     if ts is None:
         return fs, round(received, 6)
-    try:
-        t = float(ts)
-    except ValueError:
-        t = math.nan
-    if not math.isfinite(t):
-        raise ServiceInputError(f"field 'timestamp': expected seconds as a number, got {ts!r}")
-    return fs, t
+    return fs, parse_timestamp(ts)
 
 
 def install(app: Any, runtime: Any) -> None:

@@ -37,6 +37,7 @@ __all__ = [
     "LearningOrder",
     "order_key",
     "parse_learn",
+    "parse_timestamp",
     "learn_request",
 ]
 
@@ -92,20 +93,26 @@ def parse_learn(value: str | None) -> bool:
     raise ServiceInputError(f"field 'learn': expected true or false, got {value[:32]!r}")
 
 
+def parse_timestamp(text: str) -> float:
+    """The ``timestamp`` field: seconds, a finite number. Raises :class:`ServiceInputError`
+    (422) for anything else."""
+    try:
+        t = float(text)
+    except ValueError:
+        t = math.nan
+    if not math.isfinite(t):
+        raise ServiceInputError(f"field 'timestamp': expected seconds as a number, got "
+                                f"{text[:32]!r}")
+    return t
+
+
 def order_key(frame_set: str | None, timestamp: str | None) -> OrderKey | None:
     """The order key of a request from its ``frame_set`` and ``timestamp`` fields (text as
     sent): the timestamp (seconds) when given, else the frame set when it is an integer,
     else ``None``. Raises :class:`ServiceInputError` for a timestamp that is not a finite
-    number (the same rule :func:`service.events.pop_frame_set` applies)."""
+    number (:func:`parse_timestamp`, the rule :func:`service.events.pop_frame_set` echoes by)."""
     if timestamp is not None:
-        try:
-            t = float(timestamp)
-        except ValueError:
-            t = math.nan
-        if not math.isfinite(t):
-            raise ServiceInputError(f"field 'timestamp': expected seconds as a number, got "
-                                    f"{timestamp[:32]!r}")
-        return OrderKey("timestamp", t)
+        return OrderKey("timestamp", parse_timestamp(timestamp))
     if frame_set is not None and len(frame_set) <= 18:
         try:
             return OrderKey("frame_set", float(int(frame_set)))

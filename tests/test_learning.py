@@ -225,6 +225,34 @@ def test_registered_backgrounds_adapt_and_are_ordered_too(client: TestClient,
     assert client.get("/health").json()["learning"]["fixed"]["state"] == "fixed"
 
 
+@pytest.mark.xfail(strict=True, reason="dchm.segmentation: bg_max_foreground (a view mostly "
+                   "foreground is not learned) holds for online cameras only; a registered, "
+                   "adapting camera learns grey frames (the lead's side; remove this mark "
+                   "when it is fixed)")
+def test_grey_frame_sets_do_not_change_a_registered_scene(tmp_path: Path) -> None:
+    """The reporter's case, in a short window: a scene registered with its empty frames
+    that adapts to the light is sent grey frame sets (a blanked feed); its answer to a
+    real frame set stays what it was."""
+    from dchm.config import DetectorConfig
+    from dchm.pipeline import Detector
+    from dchm.segmentation import BackgroundSegmenter
+
+    root = tmp_path / "lit"
+    write_scene(root, cold_start_tiny_config(frames=1))
+    ds = Dataset.open(root)
+    cfg = DetectorConfig().replace(depth={"kind": "cardboard"}, segmentation={
+        "bg_sample_every": 1, "bg_update_every": 1, "bg_history": 5, "bg_max_masked": 2})
+    det = Detector(ds.calibration, config=cfg,
+                   segmenter=BackgroundSegmenter(cfg.segmentation).fit(ds.backgrounds()))
+    img = ds.load_frame(0).images
+    before = [(d.x, d.y) for d in det.detect(img, learn=False).detections]
+    assert before
+    grey = {n: np.full_like(i, 128) for n, i in img.items()}
+    for _ in range(10):
+        det.detect(grey)
+    assert [(d.x, d.y) for d in det.detect(img, learn=False).detections] == before
+
+
 def test_given_masks_scene_has_no_learning_state(client: TestClient, cold: Dataset) -> None:
     _register(client, cold, "masks", segmenter="given")
     assert client.get("/scenes/masks").json()["learning"] is None
