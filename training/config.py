@@ -428,7 +428,8 @@ class TrainConfig:
         (0 = all).
     background_frames: without a ``background/`` folder the background model is fitted on
         the per-camera consensus (:func:`dchm.segmentation.consensus_background`) of this
-        many evenly spaced training-split frames (25, as ``dchm replay`` registers).
+        many evenly spaced training-split frames (25, as ``dchm replay --background median``
+        registers).
     auto_input_size: the network input takes the cameras' aspect within ``net``'s pixel
         budget and at most half the camera resolution (:func:`training.loop.auto_input_size`:
         160x288 stays 160x288 for 16:9 cameras, 360x288 cameras get 144x176). False =

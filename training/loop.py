@@ -139,7 +139,8 @@ def fit_segmenter(ds, frames: Sequence[int], *,  # type: ignore[no-untyped-def]
     """The service's background model (:class:`dchm.segmentation.BackgroundSegmenter` with
     ``DetectorConfig().segmentation``), fitted on the dataset's ``background/`` frames when
     present, else on the per-camera consensus of up to ``background_frames`` evenly spaced
-    training frames (what ``dchm replay`` registers: a site has footage, not empty frames).
+    training frames (what ``dchm replay --background median`` registers: a site has footage,
+    not empty frames).
     """
     from dchm.config import DetectorConfig
     from dchm.segmentation import BackgroundSegmenter
