@@ -107,7 +107,8 @@ class SegmentationConfig:
     bg_box_margin: on an online camera, when the frame's person boxes are known, only the
         foreground within this many pixels of a box is kept out of the sample (pixels at
         processing resolution): foreground far from every person, such as light on a glass
-        wall merged with a passer-by's blob, is learned.
+        wall merged with a passer-by's blob, is learned. 0 = the boxes themselves (terrace-dev
+        cold start: MODA 77.2, against 76.8 with 8).
     bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
         (0 = no inpainting: the first frame is the seed as it is).
     bg_ghost_min_edge: online models absorb ghosts at once: a foreground blob whose outline
@@ -155,7 +156,7 @@ class SegmentationConfig:
     bg_max_foreground: float = 0.6
     bg_seed_boxes: bool = True
     bg_seed_inpaint: int = 5
-    bg_box_margin: int = 8
+    bg_box_margin: int = 0
     bg_ghost_min_edge: float = 12.0
     fg_threshold: float = 15.0
     noise_k: float = 2.5
