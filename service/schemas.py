@@ -168,7 +168,9 @@ class DetectResponse(BaseModel):
     learning: LearningStatus | None = Field(
         None, description="the scene's learning state after this frame set (null for "
         "segmenters that do not learn)")
-    learned: bool = Field(False, description="whether this frame set was learned from")
+    learned: bool = Field(False, description="whether the scene's model was let learn from "
+                          "this frame set (a view almost all foreground, over "
+                          "segmentation.bg_max_foreground, is still left out by the model)")
     not_learned: Literal["older", "repeat", "asked", "not_learning"] | None = Field(
         None, description="why not: older / repeat = its timestamp (or integer frame_set) is "
         "below / equal to the last learned one; asked = learn=false; not_learning = the scene "

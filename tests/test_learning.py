@@ -144,6 +144,15 @@ def test_learning_state_in_detect_scene_and_health(client: TestClient, cold: Dat
         "state": "warming_up", "frames_seen": b["learning"]["frames_seen"]}
 
 
+def test_openapi_documents_the_learning_fields(client: TestClient) -> None:
+    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    props = schemas["DetectResponse"]["properties"]
+    assert {"learning", "learned", "not_learned"} <= set(props)
+    assert all(p.get("description") for p in schemas["LearningStatus"]["properties"].values())
+    assert "learning" in schemas["SceneSummary"]["properties"]
+    assert "learning" in schemas["HealthResponse"]["properties"]
+
+
 def test_older_repeated_and_asked_off_frame_sets_are_answered_not_learned(
         client: TestClient, cold: Dataset) -> None:
     _register(client, cold, "order")
