@@ -99,8 +99,11 @@ class SegmentationConfig:
         this many frames (frames; the ``trusted`` fraction of the learning state).
     bg_ready_trust: the state turns ``ready`` after the warm-up once every view has at
         least this fraction of its pixels trusted (unitless, [0, 1]).
-    bg_max_foreground: an online view whose foreground covers more than this fraction of
-        the image is answered but not learned from (a covered, blanked or grey camera).
+    bg_max_foreground: a learning view (online, or registered with ``bg_adapt``) whose
+        foreground covers more than this fraction of the image is answered but not learned
+        from (a covered, blanked or grey camera).
+    bg_min_contrast: nor is a view whose pixel values' standard deviation is below this
+        (RGB units, 0-255): a uniform frame is a blanked feed, never the site.
     bg_seed_boxes: the first frame of an online camera is its seed with the person boxes
         found in it (:mod:`dchm.person_boxes`, the shipped model) filled in from around
         them, so that people standing in view from the start are foreground at once.
@@ -154,6 +157,7 @@ class SegmentationConfig:
     bg_trust_frames: int = 3
     bg_ready_trust: float = 0.9
     bg_max_foreground: float = 0.6
+    bg_min_contrast: float = 3.0
     bg_seed_boxes: bool = True
     bg_seed_inpaint: int = 5
     bg_box_margin: int = 0
@@ -187,6 +191,7 @@ class SegmentationConfig:
         _num(self, "bg_trust_frames", 1, 255, integer=True)
         _num(self, "bg_ready_trust", 0, 1)
         _num(self, "bg_max_foreground", 0, 1, lo_open=True)
+        _num(self, "bg_min_contrast", 0, 255)
         if not isinstance(self.bg_seed_boxes, bool):
             raise ConfigError(f"SegmentationConfig.bg_seed_boxes: expected a bool, got "
                               f"{self.bg_seed_boxes!r}")

@@ -225,8 +225,10 @@ class Detector:
 
     # -- stages ---------------------------------------------------------------------------
     def segment(self, images: Mapping[str, np.ndarray],
-                masks: Mapping[str, np.ndarray] | None = None) -> list[np.ndarray]:
-        """Label images at processing resolution, one per camera (calibration order)."""
+                masks: Mapping[str, np.ndarray] | None = None, *,
+                learn: bool = True) -> list[np.ndarray]:
+        """Label images at processing resolution, one per camera (calibration order);
+        ``learn`` off leaves the background model's noise floor alone."""
         if masks is None and isinstance(self.segmenter, BackgroundSegmenter):
             # every view's foreground first: it updates the noise floor that decides the
             # morphology (the noisy-footage opening), then the same cleaning for all views
@@ -234,7 +236,8 @@ class Detector:
             for cam in self.cameras:
                 if not seg.has_background(cam.name):
                     seg.seed(cam.name, images[cam.name], self._seed_unknown(images[cam.name]))
-            fgs = [seg.foreground(images[cam.name], cam.name) for cam in self.cameras]
+            fgs = [seg.foreground(images[cam.name], cam.name, learn=learn)
+                   for cam in self.cameras]
             scfg = seg.config
             if self.noisy and scfg.open_radius != self.config.noisy.open_radius:
                 scfg = dataclasses.replace(scfg, open_radius=self.config.noisy.open_radius)
@@ -340,7 +343,7 @@ class Detector:
         tm["resize"] = _ms(t)
 
         t = time.perf_counter()
-        labels = self.segment(small, masks)
+        labels = self.segment(small, masks, learn=learn)
         pc = cfg.plausibility
         own = masks is None and not isinstance(self.segmenter, GivenSegmenter)
         if pc.blob_filter and own:

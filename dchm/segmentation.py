@@ -183,7 +183,7 @@ class BackgroundSegmenter:
             self._history[name] = deque([seed], maxlen=cfg.bg_history)
             self._kept[name] = deque([trust == 0], maxlen=cfg.bg_history)
             self.set_background(name, seed)
-            self._frames_seen[name] = 1
+            self._frames_seen[name] = 0
             self._since_update[name] = 0
             self._trust[name] = trust
 
@@ -258,11 +258,13 @@ class BackgroundSegmenter:
             return
         frame = _check_rgb(frame, f"frame {camera_name!r}")
         with self._lock:
+            if (foreground is not None and np.mean(np.asarray(foreground) > 0)
+                    > self.config.bg_max_foreground) or \
+                    float(np.std(frame[::4, ::4])) < self.config.bg_min_contrast:
+                return   # a covered, blanked or grey view: answered, not learned
             if (foreground is not None and camera_name not in self.fitted
                     and camera_name in self._bg and self.config.bg_method == "median"):
                 foreground = self._online_update(frame, camera_name, foreground, people)
-                if foreground is None:
-                    return
             self._observe(frame, camera_name, foreground)
 
     def learns_online(self, name: str) -> bool:
@@ -277,7 +279,7 @@ class BackgroundSegmenter:
                 and bool((trust < self.config.bg_trust_frames).any()))
 
     def _online_update(self, frame: np.ndarray, name: str, foreground: np.ndarray,
-                       people: np.ndarray | None = None) -> np.ndarray | None:
+                       people: np.ndarray | None = None) -> np.ndarray:
         """What an online camera learns before its sample is taken: ghosts are absorbed
         at once (their pixels written into the model and its whole window), the trust of
         the pixels seen as background grows. Returns the foreground to keep out of the
@@ -291,8 +293,6 @@ class BackgroundSegmenter:
                              interpolation=cv2.INTER_NEAREST)
         lab = lab.astype(np.int32, copy=False)
         fg = lab > 0
-        if fg.mean() > cfg.bg_max_foreground:
-            return None
         B = self._bg[name]
         if B.shape != frame.shape:
             B = shrink_image(B, frame.shape[1], frame.shape[0])
@@ -426,16 +426,19 @@ class BackgroundSegmenter:
         self.observe(frame, camera_name)
 
     # segmentation ----------------------------------------------------------------------
-    def foreground(self, image: np.ndarray, camera_name: str) -> np.ndarray:
+    def foreground(self, image: np.ndarray, camera_name: str, *, learn: bool = True
+                   ) -> np.ndarray:
         """(H, W, 3) uint8 RGB -> (H, W) bool foreground before morphology (a camera with
-        no model yet starts one from this frame)."""
+        no model yet starts one from this frame). learn: off, the frame leaves the running
+        noise floor alone too (a frame set answered but not learned from)."""
         image = _check_rgb(image, f"image {camera_name!r}")
         if camera_name not in self._bg:
             self.observe(image, camera_name)
         h, w = image.shape[:2]
         st = self._stats(camera_name, h, w)
-        seeded_now = camera_name not in self.fitted and self._frames_seen.get(camera_name, 0) <= 1
-        level = noise_floor(image, st)
+        seeded_now = camera_name not in self.fitted and self._frames_seen.get(camera_name, 0) == 0
+        blank = float(np.std(image[::4, ::4])) < self.config.bg_min_contrast
+        level = noise_floor(image, st) if learn and not blank else float("nan")
         if np.isfinite(level) and not seeded_now:
             # (a model seeded from this very frame says nothing of the camera's noise); the
             # first frames are averaged evenly, then the running mean takes over

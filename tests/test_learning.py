@@ -196,9 +196,6 @@ def test_a_frame_set_not_learned_leaves_the_answers_to_come_as_they_were(
     assert got["learning"] == want["learning"]
 
 
-@pytest.mark.xfail(strict=True, reason="dchm.segmentation: BackgroundSegmenter.foreground "
-                   "updates the running noise floor also for a frame set detected with "
-                   "learn=False (the lead's side; remove this mark when it is fixed)")
 def test_a_frame_set_not_learned_leaves_the_noise_floor_alone(cold: Dataset) -> None:
     from dchm.config import DetectorConfig
     from dchm.pipeline import Detector
@@ -234,10 +231,6 @@ def test_registered_backgrounds_adapt_and_are_ordered_too(client: TestClient,
     assert client.get("/health").json()["learning"]["fixed"]["state"] == "fixed"
 
 
-@pytest.mark.xfail(strict=True, reason="dchm.segmentation: bg_max_foreground (a view mostly "
-                   "foreground is not learned) holds for online cameras only; a registered, "
-                   "adapting camera learns grey frames (the lead's side; remove this mark "
-                   "when it is fixed)")
 def test_grey_frame_sets_do_not_change_a_registered_scene(tmp_path: Path) -> None:
     """The reporter's case, in a short window: a scene registered with its empty frames
     that adapts to the light is sent grey frame sets (a blanked feed); its answer to a
