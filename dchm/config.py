@@ -99,6 +99,9 @@ class SegmentationConfig:
         this many frames (frames; the ``trusted`` fraction of the learning state).
     bg_ready_trust: the state turns ``ready`` after the warm-up once every view has at
         least this fraction of its pixels trusted (unitless, [0, 1]).
+    bg_min_seen: an online model's median at a pixel counts only once at least this many of
+        its samples saw the pixel (were not kept out there); until then the pixel keeps its
+        model (samples).
     bg_max_foreground: a learning view (online, or registered with ``bg_adapt``) whose
         foreground covers more than this fraction of the image is answered but not learned
         from (a covered, blanked or grey camera).
@@ -107,11 +110,11 @@ class SegmentationConfig:
     bg_seed_boxes: the first frame of an online camera is its seed with the person boxes
         found in it (:mod:`dchm.person_boxes`, the shipped model) filled in from around
         them, so that people standing in view from the start are foreground at once.
-    bg_box_margin: on an online camera, when the frame's person boxes are known, only the
-        foreground within this many pixels of a box is kept out of the sample (pixels at
-        processing resolution): foreground far from every person, such as light on a glass
-        wall merged with a passer-by's blob, is learned. 0 = the boxes themselves (terrace-dev
-        cold start: MODA 77.2, against 76.8 with 8).
+    bg_box_trust: on an online camera whose person boxes have covered at least this
+        fraction of the pixels of the people its detections stood on (a running mean: the
+        box detector's recall on this site, measured without labels), the boxes alone keep
+        people out of the samples, and foreground away from every person (light on glass, a
+        reflection) is learned; below it, every foreground blob is kept out (unitless).
     bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
         (0 = no inpainting: the first frame is the seed as it is).
     bg_ghost_min_edge: online models absorb ghosts at once: a foreground blob whose outline
@@ -156,11 +159,13 @@ class SegmentationConfig:
     bg_warmup: int = 10
     bg_trust_frames: int = 3
     bg_ready_trust: float = 0.9
+    bg_min_seen: int = 3
     bg_max_foreground: float = 0.6
     bg_min_contrast: float = 3.0
     bg_seed_boxes: bool = True
+    bg_seed_score: float = 0.1
     bg_seed_inpaint: int = 5
-    bg_box_margin: int = 0
+    bg_box_trust: float = 0.7
     bg_ghost_min_edge: float = 12.0
     fg_threshold: float = 15.0
     noise_k: float = 2.5
@@ -190,13 +195,15 @@ class SegmentationConfig:
         _num(self, "bg_warmup", 0, 100000, integer=True)
         _num(self, "bg_trust_frames", 1, 255, integer=True)
         _num(self, "bg_ready_trust", 0, 1)
+        _num(self, "bg_min_seen", 1, 100000, integer=True)
         _num(self, "bg_max_foreground", 0, 1, lo_open=True)
         _num(self, "bg_min_contrast", 0, 255)
         if not isinstance(self.bg_seed_boxes, bool):
             raise ConfigError(f"SegmentationConfig.bg_seed_boxes: expected a bool, got "
                               f"{self.bg_seed_boxes!r}")
+        _num(self, "bg_seed_score", 0, 1)
         _num(self, "bg_seed_inpaint", 0, 50, integer=True)
-        _num(self, "bg_box_margin", 0, 1000, integer=True)
+        _num(self, "bg_box_trust", 0, 1)
         _num(self, "bg_ghost_min_edge", 0, 10000)
         if not isinstance(self.bg_adapt, bool):
             raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "

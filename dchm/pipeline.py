@@ -268,7 +268,7 @@ class Detector:
         det = self.person_box_detector()
         if det is None:
             return None
-        boxes, _ = det.detect(image, score_threshold=self.config.box_feet.score_threshold)
+        boxes, _ = det.detect_tiled(image, score_threshold=self.config.segmentation.bg_seed_score)
         return boxes_mask(boxes, image.shape[:2], margin=2)
 
     def estimate_depth(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
@@ -352,16 +352,12 @@ class Detector:
                                       min_width=pc.min_width, foot_margin=pc.foot_margin)[0]
                       for lab, cam in zip(labels, self.cameras, strict=True)]
         boxes = _BoxCache(self, small)
-        if own and learn and isinstance(self.segmenter, BackgroundSegmenter):
-            # the background learns the frame, minus the people (selective update); where
-            # it has not seen the floor yet, minus the person boxes only
-            seg = self.segmenter
+        learning = own and learn and isinstance(self.segmenter, BackgroundSegmenter)
+        if learning:
+            # a registered background learns the frame minus the people (selective update)
             for lab, cam in zip(labels, self.cameras, strict=True):
-                want = seg.needs_people(cam.name) or (self.box_feet_on and seg.learns_online(
-                    cam.name))
-                people = (boxes_mask(boxes.get(cam.name), lab.shape, margin=2)
-                          if want and boxes.available() else None)
-                seg.observe(small[cam.name], cam.name, lab, people=people)
+                if not self.segmenter.learns_online(cam.name):  # type: ignore[union-attr]
+                    self.segmenter.observe(small[cam.name], cam.name, lab)  # type: ignore[union-attr]
         tm["segment"] = _ms(t)
         names = self.names
 
@@ -379,6 +375,8 @@ class Detector:
                                           [names[v] for v in groups[i][2]]))
                 dets.sort(key=lambda d: -d.confidence)
             tm["cluster"] = _ms(t)
+            if learning:
+                self._learn_online(small, labels, None, boxes)
             tm["total"] = _ms(t_all)
             return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)),
                                    learning=self.learning())
@@ -438,12 +436,40 @@ class Detector:
         tm["match"] = _ms(t)
 
         t = time.perf_counter()
-        dets = self._cluster(g, ids, labels, cc, feet)
+        confirmed: set[tuple[int, int]] = set()
+        dets = self._cluster(g, ids, labels, cc, feet, kept_masks=confirmed)
+        if learning:
+            self._learn_online(small, labels, [
+                np.isin(lab, [k for v, k in confirmed if v == j]) & (lab > 0)
+                for j, lab in enumerate(labels)], boxes)
         tm["cluster"] = _ms(t)
         tm["total"] = _ms(t_all)
         return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)), switched,
                                dict(zip(names, feet, strict=True)) if feet else {},
                                self.learning())
+
+    def _learn_online(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
+                      confirmed: list[np.ndarray] | None, boxes: _BoxCache) -> None:
+        """An online background learns the frame set minus the people (``labels``).
+
+        Person boxes, where found (on noisy footage, or while a view has pixels never seen
+        as background), keep people out of the pixels never seen; once they have covered at
+        least ``segmentation.bg_box_trust`` of the pixels of the people the detections
+        stood on (``confirmed``: per view, (H, W) bool; a running mean, the box detector's
+        recall on this site measured without labels), they alone keep people out, and
+        foreground away from every person (light on glass, a reflection) is learned.
+        """
+        seg = self.segmenter
+        assert isinstance(seg, BackgroundSegmenter)
+        for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True)):
+            if not seg.learns_online(cam.name):
+                continue
+            people = None
+            if (seg.needs_people(cam.name) or self.box_feet_on) and boxes.available():
+                people = boxes_mask(boxes.get(cam.name), lab.shape, margin=2)
+                if confirmed is not None and confirmed[j].any():
+                    seg.note_box_coverage(cam.name, float(people[confirmed[j]].mean()))
+            seg.observe(images[cam.name], cam.name, lab, people=people)
 
     def learning(self) -> LearningState | None:
         """The background model's learning state over this detector's cameras
@@ -574,7 +600,10 @@ class Detector:
 
     def _cluster(self, g: Gaussians, ids: np.ndarray, labels: list[np.ndarray],
                  cc: ClusteringConfig | None = None,
-                 feet: list[ViewFeet] | None = None) -> list[Detection]:
+                 feet: list[ViewFeet] | None = None, *,
+                 kept_masks: set[tuple[int, int]] | None = None) -> list[Detection]:
+        """The detections of the matched points; ``kept_masks``, when given, receives the
+        ``(view, label)`` masks that gave a kept detection ``min_samples`` points."""
         cc = cc or self.config.clustering
         xy = g.means[:, :2]
         clusters = split_by_masks(cluster_by_id(xy, ids, cc), xy, g.view, g.label,
@@ -613,6 +642,10 @@ class Detector:
             ok[idx] = crop_to_area(centres[idx], self.calibration.ground, cc.ground_margin)
             idx = np.nonzero(ok)[0]
         keep = idx[ground_nms(centres[idx], conf[idx], cc.nms_radius)]
+        if kept_masks is not None and keep.size:
+            for keys in cluster_masks([clusters[i] for i in keep], g.view, g.label,
+                                      cc.min_samples):
+                kept_masks |= keys
         names = self.names
         dets = []
         for i in keep:

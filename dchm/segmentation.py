@@ -133,6 +133,7 @@ class BackgroundSegmenter:
         self._noise_n: dict[str, int] = {}     # frames in it
         self._trust: dict[str, np.ndarray] = {}     # uint8 (h, w): frames seen as background
         self._kept: dict[str, deque[np.ndarray]] = {}   # online: bool (h, w) per sample
+        self._box_cover: dict[str, float] = {}   # running share of people inside boxes
         self.fitted: set[str] = set()
 
     # model -----------------------------------------------------------------------------
@@ -246,12 +247,11 @@ class BackgroundSegmenter:
         (any size; resized): those pixels, dilated by ``bg_mask_dilation``, take the
         current background's values in the sample, so people are not learned.
         people: optional (h, w) bool, where people are by another cue than the background
-            model (person boxes): on an online camera's untrusted pixels (not yet seen as
-            background in ``bg_trust_frames`` frames, such as the filled-in first-frame
-            boxes) only these are kept out, so the floor there is learned as soon as nobody
-            stands on it; elsewhere the foreground within ``bg_box_margin`` pixels of them
-            (foreground far from every person box, such as light on a glass wall, is
-            learned).
+            model (person boxes): on an online camera's unseen pixels (never yet seen as
+            background, such as the filled-in first-frame boxes) only these are kept out,
+            so the floor there is learned as soon as nobody stands on it; elsewhere too once
+            the boxes have covered ``bg_box_trust`` of the confirmed people
+            (:meth:`note_box_coverage`).
         Frozen (fitted, ``bg_adapt`` off) cameras are left alone.
         """
         if not self.learns(camera_name):
@@ -271,12 +271,19 @@ class BackgroundSegmenter:
         """Whether camera ``name`` has an online model (no registered background)."""
         return name not in self.fitted
 
+    def note_box_coverage(self, name: str, fraction: float) -> None:
+        """Record that person boxes covered ``fraction`` of the confirmed people's pixels in
+        camera ``name``'s frame (running mean, weight ``noise_smoothing``)."""
+        old = self._box_cover.get(name)
+        a = self.config.noise_smoothing
+        self._box_cover[name] = fraction if old is None else (1 - a) * old + a * fraction
+
     def needs_people(self, name: str) -> bool:
-        """Whether camera ``name`` is online with pixels not trusted yet (then the
+        """Whether camera ``name`` is online with pixels never seen yet (then the
         :class:`~dchm.pipeline.Detector` finds person boxes for :meth:`observe`)."""
         trust = self._trust.get(name)
         return (name not in self.fitted and trust is not None
-                and bool((trust < self.config.bg_trust_frames).any()))
+                and bool((trust == 0).any()))
 
     def _online_update(self, frame: np.ndarray, name: str, foreground: np.ndarray,
                        people: np.ndarray | None = None) -> np.ndarray:
@@ -329,10 +336,8 @@ class BackgroundSegmenter:
             if pm.shape != fg.shape:
                 pm = cv2.resize(pm.astype(np.uint8), (fg.shape[1], fg.shape[0]),
                                 interpolation=cv2.INTER_NEAREST) > 0
-            near = pm
-            if cfg.bg_box_margin > 0 and pm.any():
-                near = cv2.dilate(pm.astype(np.uint8), _disk(cfg.bg_box_margin)) > 0
-            keep_out = np.where(trust < cfg.bg_trust_frames, pm, fg & near)
+            seen = pm if self._box_cover.get(name, 0.0) >= cfg.bg_box_trust else fg
+            keep_out = np.where(trust == 0, pm, seen)
         d = frame.astype(np.float32) - B
         calm = _chsum(cv2.multiply(d, d)) < cfg.fg_threshold ** 2
         grow = calm & ~keep_out
@@ -415,7 +420,8 @@ class BackgroundSegmenter:
         if warming or n >= max(1, cfg.bg_update_every // cfg.bg_sample_every):
             if online:
                 self.set_background(camera_name, masked_median(
-                    list(hist), list(self._kept[camera_name]), self._bg[camera_name]))
+                    list(hist), list(self._kept[camera_name]), self._bg[camera_name],
+                    cfg.bg_min_seen))
             else:
                 self.set_background(camera_name, np.median(np.stack(hist), axis=0))
             n = 0
@@ -445,7 +451,9 @@ class BackgroundSegmenter:
             n = self._noise_n.get(camera_name, 0) + 1
             self._noise_n[camera_name] = n
             old = self._noise.get(camera_name)
-            a = max(self.config.noise_smoothing, 1.0 / n)
+            a = self.config.noise_smoothing
+            if camera_name not in self.fitted:
+                a = max(a, 1.0 / n)
             self._noise[camera_name] = level if old is None else (1.0 - a) * old + a * level
         return foreground_mask(image, st, self.config)
 
@@ -494,11 +502,13 @@ _BIG = np.float32(1e6)
 
 
 def masked_median(samples: Sequence[np.ndarray], kept_out: Sequence[np.ndarray],
-                  fallback: np.ndarray) -> np.ndarray:
+                  fallback: np.ndarray, min_seen: int = 1) -> np.ndarray:
     """Per-pixel median of ``samples`` over the samples that saw each pixel.
 
     samples: T x (H, W, 3) uint8 RGB; kept_out: T x (H, W) bool, the pixels each sample did
-    not see (people). A pixel no sample saw keeps ``fallback`` ((H, W, 3) float). The kept-out
+    not see (people). A pixel fewer than ``min_seen`` samples saw keeps ``fallback``
+    ((H, W, 3) float; one frame in which a person detector missed a standing person does
+    not make them floor). The kept-out
     values are replaced by +-1e6 in turn along time, so they cancel in one ``np.median``
     (with an odd count the result is off by half a rank). Returns (H, W, 3) float32.
     """
@@ -509,7 +519,7 @@ def masked_median(samples: Sequence[np.ndarray], kept_out: Sequence[np.ndarray],
     sign = np.where(np.cumsum(M, axis=0, dtype=np.int32) % 2 == 1, _BIG, -_BIG)
     S = np.where(M[..., None], sign[..., None], S)
     med = np.median(S, axis=0)
-    unseen = M.all(axis=0)
+    unseen = (~M).sum(axis=0) < max(1, min(int(min_seen), len(M)))
     if unseen.any():
         fb = np.asarray(fallback, np.float32)
         if fb.shape != med.shape:
