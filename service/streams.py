@@ -438,10 +438,16 @@ class StreamSession:
     ----------
     frame_sets: processed sets; skipped: sets passed over; latencies_ms: the last 512
     frame-to-answer times; last_event: the newest answer; last_images: camera -> RGB of
-    the newest processed set (the live page's tiles); recent_images: the last 8 sets'.
+    the newest processed set; recent_images: the last :attr:`FRAME_SETS_KEPT` sets' (the
+    live page's tiles, ``GET .../streams/frames/{camera}.jpg?fs=N``); last_learning: the
+    learning state of the scene's background model the detector reported with the newest
+    set (``None`` while the detector reports none).
     """
 
     LATENCY_WINDOW = 512
+    #: Processed frame sets whose pictures are kept for the live page (each costs one RGB
+    #: frame per camera: 8 sets of 4 cameras at 1920 x 1080 are about 200 MB).
+    FRAME_SETS_KEPT = 8
 
     def __init__(self, runtime: Runtime, scene: SceneState, sources: Mapping[str, str],
                  options: StreamOptions | None = None,
@@ -480,7 +486,9 @@ class StreamSession:
         self.last_images: dict[str, np.ndarray] = {}
         #: (frame set id, camera -> RGB) of the last few sets, so a page can fetch the
         #: frames that belong to the answer it shows.
-        self.recent_images: deque[tuple[int, dict[str, np.ndarray]]] = deque(maxlen=8)
+        self.recent_images: deque[tuple[int, dict[str, np.ndarray]]] = deque(
+            maxlen=self.FRAME_SETS_KEPT)
+        self.last_learning: dict[str, Any] | None = None
         self.started = time.time()
         self._halt = threading.Event()
         self._last_key: float | None = None
@@ -635,6 +643,7 @@ class StreamSession:
             encode_ms = (time.perf_counter() - t0) * 1000.0
             res = detect_parts(self.runtime, Parts(fields={"scene": self.scene.scene_id},
                                                    files=files))
+            self.last_learning = learning_dict(getattr(res, "learning", None))
             return ([_plain(d) for d in res.detections],
                     {"encode": round(encode_ms, 3), **res.timings_ms})
         # Some cameras left out: their subset's detector on the frames as they are (scaled
@@ -650,6 +659,7 @@ class StreamSession:
             images[c] = img
         prep_ms = (time.perf_counter() - t0) * 1000.0
         out = run_detector(prepared.detector, images, None, None, prepared.lock)
+        self.last_learning = learning_dict(getattr(out, "learning", None))
         tm = {"decode": round(prep_ms, 3)}
         tm.update({("detector_total" if k == "total" else k): round(v, 3)
                    for k, v in out.timings_ms.items()})
@@ -685,7 +695,8 @@ class StreamSession:
                                                    self._t0), 6),
                 "cameras": sorted(fs.frames), "missing": fs.missing, "detections": det_out,
                 "tracks": tracks, "timings_ms": timings, "skipped": fs.skipped,
-                "skipped_total": self.skipped}
+                "skipped_total": self.skipped,
+                **({"learning": self.last_learning} if self.last_learning else {})}
 
     # -- the loop -------------------------------------------------------------------------
     def _run(self) -> None:
@@ -751,6 +762,17 @@ class StreamSession:
                 "p95": round(float(np.percentile(lat, 95)), 3),
                 "max": round(float(lat.max()), 3)}
 
+    def frame_image(self, camera: str, frame_set: int | None) -> np.ndarray | None:
+        """Camera ``camera``'s RGB frame of processed set ``frame_set`` while it is one of
+        the last :attr:`FRAME_SETS_KEPT` (``None`` = the newest set's); ``None`` when that
+        set is no longer kept or the camera was not in it (never another set's frame)."""
+        if frame_set is None:
+            return self.last_images.get(camera)
+        for k, imgs in list(self.recent_images):
+            if k == frame_set:
+                return imgs.get(camera)
+        return None
+
     def status(self) -> dict[str, Any]:
         now = time.monotonic()
         cams = {c: r.status(now) for c, r in self.readers.items()}
@@ -769,6 +791,20 @@ def _plain(d: Any) -> tuple[float, float, float, list[str]]:
     else:
         x, y, c, v = d.x, d.y, d.confidence, d.views
     return float(x), float(y), float(c), [str(n) for n in v]
+
+
+def learning_dict(learning: Any) -> dict[str, Any] | None:
+    """The detector's learning state as the event's ``learning`` object (``state``,
+    ``frames_seen``, ``frames_needed``, ``trusted``), from a dict or an object with
+    ``to_dict()`` or those attributes; ``None`` when the detector reports none."""
+    if learning is None:
+        return None
+    if isinstance(learning, Mapping):
+        return dict(learning)
+    if hasattr(learning, "to_dict"):
+        return dict(learning.to_dict())
+    keys = ("state", "frames_seen", "frames_needed", "trusted")
+    return {k: getattr(learning, k) for k in keys if hasattr(learning, k)} or None
 
 
 def first_camera(fs: FrameSetInput) -> str:

@@ -343,7 +343,7 @@ def test_stream_api_events_health_and_detect_echo(live) -> None:
         assert st["state"] == "running" and st["frame_sets"] >= 2
         page = c.get("/scenes/s1/view")
         assert page.status_code == 200 and 'const SCENE = "s1"' in page.text
-        assert "http" not in page.text.split("<script>")[1].split("fetch(")[0]  # no CDN
+        assert "http" not in page.text  # no CDN: everything from this service
         # POST /detect echoes the frame set id and timestamp.
         png = cv2.imencode(".png", np.zeros((H, W, 3), np.uint8))[1].tobytes()
         files = [(n, (f"{n}.png", png, "image/png")) for n in cal.names]

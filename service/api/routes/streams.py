@@ -6,8 +6,8 @@
 * ``GET /scenes/{id}/streams``: the status (cameras' states, counts, latency).
 * ``DELETE /scenes/{id}/streams``: stops it; the final status.
 * ``GET /scenes/{id}/streams/frames/{camera}.jpg?fs=N``: a camera's frame of processed
-  frame set N (one of the last 8; else the newest), at most 640 px wide (the live page's
-  tiles).
+  frame set N while it is one of the last 8 (404 after: never another set's frame; no
+  ``fs`` = the newest), at most 640 px wide (the live page's tiles).
 * ``GET /scenes/{id}/events``: Server-Sent Events, one ``frameset`` message per processed
   frame set (frame set id, timestamp, detections with track ids and their pixel positions
   per camera, tracks, per-stage timings, skipped count) and an ``end`` message when the
@@ -127,23 +127,19 @@ def stop_stream(scene_id: SceneId, request: Request) -> dict[str, Any]:
 
 
 @router.get("/{scene_id}/streams/frames/{camera}.jpg", responses=_ERRORS,
-            response_class=Response, summary="The newest processed frame of one camera")
+            response_class=Response, summary="One camera's frame of a processed frame set")
 def stream_frame(
     scene_id: SceneId, camera: str, request: Request,
-    fs: Annotated[int | None, Query(description="that frame set's frame, if still kept "
-                                    "(the last 8); else the newest")] = None,
+    fs: Annotated[int | None, Query(description="that frame set's frame while it is one of "
+                                    "the last 8 processed (404 after); none = the newest")
+                  ] = None,
 ) -> Response:
     session = _manager(request).get(scene_id)
-    img = None
-    if session is not None:
-        images = session.last_images
-        for k, imgs in list(session.recent_images):
-            if k == fs:
-                images = imgs
-        img = images.get(camera)
+    img = session.frame_image(camera, fs) if session is not None else None
     if img is None:
+        which = "yet" if fs is None else f"in frame set {fs} (only the last 8 are kept)"
         raise HTTPException(404, f"no processed frame of camera {camera!r} in scene "
-                                 f"{scene_id!r} yet")
+                                 f"{scene_id!r} {which}")
     h, w = img.shape[:2]
     if w > 640:
         img = cv2.resize(img, (640, round(h * 640 / w)), interpolation=cv2.INTER_AREA)
