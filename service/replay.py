@@ -10,8 +10,9 @@ segmented, projected detections and GT, beside the bird's-eye view).
 
 Backends:
 
-* :class:`HttpBackend` talks to a running service (``PUT /scenes/{id}``, ``POST /detect``);
-  any ``httpx.Client`` works, including FastAPI's ``TestClient``. Image files go as they are on
+* :class:`HttpBackend` talks to a running service (``PUT /scenes/{id}``, ``POST /detect``)
+  through :class:`dchm.client.Client`; any ``httpx.Client`` works, including FastAPI's
+  ``TestClient``. Image files go as they are on
   disk; masks and depth maps as 16-bit PNGs.
 * :class:`LocalBackend` runs the service's own code (registration, decoding, detection) in
   this process on the same file parts, so its answers equal the service's. It also keeps the
@@ -25,7 +26,6 @@ loop; a 503 first waits its ``Retry-After``) and, if it still fails, reported in
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 import time
@@ -201,58 +201,46 @@ def frame_files(ds: Dataset, frame: int, options: ReplayOptions) -> Files:
 
 
 class HttpBackend:
-    """A running service at ``client.base_url`` (an ``httpx.Client``, or a ``TestClient``).
+    """A running service, through :class:`dchm.client.Client`.
 
-    Time-outs are the client's (``httpx.Client(base_url=..., timeout=...)``).
+    ``client``: a :class:`dchm.client.Client`, or an ``httpx.Client`` (FastAPI's
+    ``TestClient`` too) whose base URL, headers and time-outs are used as they are.
     """
 
     def __init__(self, client: Any) -> None:
-        self.client = client
+        from dchm.client import Client
 
-    def _call(self, method: str, url: str, **kw: Any) -> Any:
-        import httpx
-
-        try:
-            return self.client.request(method, url, **kw)
-        except httpx.HTTPError as exc:
-            raise ReplayError(f"cannot reach the service at {self.client.base_url}: "
-                              f"{type(exc).__name__}: {exc}") from None
-
-    @staticmethod
-    def _detail(resp: Any) -> str:
-        try:
-            return str(resp.json().get("detail"))
-        except (ValueError, AttributeError):
-            return resp.text[:300]
+        self.api = client if isinstance(client, Client) else Client(http=client)
 
     def register(self, scene_id: str, calibration: Calibration,
                  backgrounds: Mapping[str, np.ndarray] | None, options: ReplayOptions) -> None:
-        data = {"segmenter": options.segmenter, "method": options.method,
-                "config": json.dumps(options.config)}
-        if options.depth:
-            data["depth"] = options.depth
-        if options.model_name:
-            data["depth_model"] = options.model_name
-        files: list[tuple[str, tuple[str, bytes, str]]] = [
-            ("calibration", ("calibration.json", calibration.to_json().encode(),
-                             "application/json"))]
-        for name, img in (backgrounds or {}).items():
-            files.append((f"background_{name}", (f"{name}.png", encode_image(img, ".png"),
-                                                 "image/png")))
-        resp = self._call("PUT", f"/scenes/{scene_id}", data=data, files=files)
-        if resp.status_code not in (200, 201):
-            raise ReplayError(f"scene {scene_id!r} refused ({resp.status_code}): "
-                              f"{self._detail(resp)}")
+        from dchm.client import ServiceError, ServiceUnreachable
+
+        try:
+            self.api.put_scene(scene_id, calibration,
+                               {n: encode_image(img, ".png") for n, img in
+                                (backgrounds or {}).items()},
+                               segmenter=options.segmenter, method=options.method,
+                               config=options.config, depth=options.depth or None,
+                               depth_model=options.model_name)
+        except ServiceUnreachable as exc:
+            raise ReplayError(str(exc)) from None
+        except ServiceError as exc:
+            raise ReplayError(f"scene {scene_id!r} refused ({exc.status}): "
+                              f"{exc.detail}") from None
 
     def detect(self, scene_id: str, ds: Dataset, frame: int, options: ReplayOptions
                ) -> tuple[list[dict[str, Any]], dict[str, float]]:
-        files = frame_files(ds, frame, options)
-        resp = self._call("POST", "/detect", data={"scene": scene_id}, files=files)
-        if resp.status_code == 503:  # busy: wait as told; replay's loop retries
-            time.sleep(min(30.0, float(resp.headers.get("retry-after", "1") or 1)))
-        if resp.status_code != 200:
-            raise RuntimeError(f"HTTP {resp.status_code}: {self._detail(resp)}")
-        body = resp.json()
+        from dchm.client import ServiceError, ServiceUnreachable
+
+        try:
+            body = self.api.detect(scene_id, frame_files(ds, frame, options))
+        except ServiceUnreachable as exc:
+            raise ReplayError(str(exc)) from None
+        except ServiceError as exc:
+            if exc.status == 503:  # busy: wait as told; replay's loop retries
+                time.sleep(min(30.0, exc.retry_after or 1.0))
+            raise RuntimeError(str(exc)) from None
         return body["detections"], body["timings_ms"]
 
 
