@@ -8,6 +8,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 from .core.config import Settings
 
@@ -38,10 +39,13 @@ def wait_healthy(url: str, timeout: float = 30.0) -> dict:
 
 
 @contextmanager
-def serve_in_thread(settings: Settings, timeout: float = 30.0) -> Iterator[str]:
+def serve_in_thread(settings: Settings, timeout: float = 30.0,
+                    app: Any | None = None) -> Iterator[str]:
     """Start uvicorn on ``settings.host``:``settings.port`` (0 = a free port) in a thread.
 
-    Yields the base URL once ``/health`` answers; stops the server on exit.
+    ``app``: the app to serve (default ``create_app(settings)``); its lifespan has run
+    (``app.state.streams`` is set) once this yields. Yields the base URL once ``/health``
+    answers; stops the server on exit.
     """
     import uvicorn
 
@@ -51,8 +55,8 @@ def serve_in_thread(settings: Settings, timeout: float = 30.0) -> Iterator[str]:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((settings.host, settings.port))
     host, port = sock.getsockname()[:2]
-    config = uvicorn.Config(create_app(settings), log_level="warning", access_log=False,
-                            lifespan="on")
+    config = uvicorn.Config(app if app is not None else create_app(settings),
+                            log_level="warning", access_log=False, lifespan="on")
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]},
                               name="dchm-uvicorn", daemon=True)
