@@ -167,16 +167,16 @@ def plot_bev(
                label=f"false positive ({int((~pm).sum())})")
     for c, xy in zip(cams, centres, strict=True):
         ax.scatter([xy[0]], [xy[1]], s=60, marker="^", color="black")
-        ax.annotate(c.name, (xy[0], xy[1]), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax.annotate(c.name, (xy[0], xy[1]), textcoords="offset points", xytext=(4, 4), fontsize=9)
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     if title:
-        ax.set_title(title, fontsize=9)
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=4, fontsize=7,
-              frameon=False)
+        ax.set_title(title, fontsize=10)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2 if width_px >= 600 else 1,
+              fontsize=9, frameon=False)
     fig.tight_layout()
     fig.canvas.draw()
     box = ax.get_window_extent()
@@ -229,6 +229,47 @@ def _tint_mask(tile: np.ndarray, labels: np.ndarray) -> None:
     tile[edges & fg] = MASK_COLOUR
 
 
+def _legend_items(errors: bool, masks: bool, note: str | None
+                  ) -> list[tuple[tuple[int, int, int] | None, str]]:
+    """(colour or ``None`` for plain text, label) lines of an overlay's legend."""
+    items: list[tuple[tuple[int, int, int] | None, str]] = []
+    if errors:
+        items += [(DETECTION_COLOUR, "detection, matched"),
+                  (FALSE_COLOUR, "false positive (detection, no GT within 0.5 m)"),
+                  (GT_COLOUR, "ground truth, found"),
+                  (MISSED_COLOUR, "ground truth, missed")]
+    else:
+        items += [(DETECTION_COLOUR, "detection"), (GT_COLOUR, "ground truth")]
+    items.append((None, f"line: foot to {PERSON_HEIGHT:g} m up, dot at the foot"))
+    if masks:
+        items.append((MASK_COLOUR, "segmented foreground (the detector's masks)"))
+    if note:
+        items.append((None, note))
+    return items
+
+
+def _draw_legend(box: np.ndarray, items: list[tuple[tuple[int, int, int] | None, str]],
+                 thick: int) -> None:
+    """Legend lines into ``box`` (an image region, in place): two columns when they fit
+    in height only so, a colour swatch then the label; text at least 0.5 scale."""
+    box[:] = 34
+    scale = max(0.5, 0.45 * thick)
+    t = max(1, thick)
+    line_h = int(22 * scale / 0.5)
+    rows_fit = max(1, (box.shape[0] - 8) // line_h)
+    ncol = 1 if len(items) <= rows_fit else 2
+    col_w = box.shape[1] // ncol
+    per_col = math.ceil(len(items) / ncol)
+    for k, (colour, text) in enumerate(items):
+        c, r = divmod(k, per_col)
+        x, y = 8 + c * col_w, 6 + (r + 1) * line_h - line_h // 4
+        if colour is not None:
+            cv2.line(box, (x, y - line_h // 3), (x + 18, y - line_h // 3), colour, 3 * t)
+            x += 26
+        cv2.putText(box, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (235, 235, 235), t,
+                    cv2.LINE_AA)
+
+
 def plot_camera_overlay(
     images: Mapping[str, np.ndarray],
     calibration: Calibration,
@@ -240,6 +281,9 @@ def plot_camera_overlay(
     columns: int | None = None,
     height: float = PERSON_HEIGHT,
     masks: Mapping[str, np.ndarray] | None = None,
+    errors: bool = False,
+    legend: bool = False,
+    note: str | None = None,
 ) -> np.ndarray:
     """Tile the camera views with projected detections (and optionally GT) drawn in.
 
@@ -258,6 +302,11 @@ def plot_camera_overlay(
     columns: tiles per row; default ``ceil(sqrt(n_views))``.
     masks: optional camera name -> (h, w) int label image (any size): foreground is tinted
         in :data:`MASK_COLOUR` and each blob outlined, so wrong masks show.
+    errors: with ``gt_xy``, mark the metric's errors in the views as in the BEV
+        (:func:`bev_counts`, 0.5 m): false positives in :data:`FALSE_COLOUR`, missed GT in
+        :data:`MISSED_COLOUR`.
+    legend: add a legend of what is drawn, in the empty cells of the last row when there
+        are any, else in a strip under the tiles. note: one more legend line.
 
     Returns
     -------
@@ -268,13 +317,22 @@ def plot_camera_overlay(
         raise ValueError(f"overlay: no image for any camera of {calibration.names}")
     det = points_xy(detections_xy, "detections_xy")
     gt = None if gt_xy is None else points_xy(gt_xy, "gt_xy")
+    det_ok = np.ones(len(det), bool)
+    gt_ok = None if gt is None else np.ones(len(gt), bool)
+    if errors and gt is not None:
+        gt_ok, det_ok, _, _ = bev_counts(gt, det)
     ncol = columns or math.ceil(math.sqrt(len(names)))
     nrow = math.ceil(len(names) / ncol)
     first = images[names[0]]
     tile_w = max(16, int(max_width // ncol))
     tile_h = max(9, int(round(tile_w * first.shape[0] / first.shape[1])))
-    canvas = np.zeros((nrow * tile_h, ncol * tile_w, 3), np.uint8)
     thick = max(1, round(tile_w / 320))
+    empty = nrow * ncol - len(names)
+    items = _legend_items(errors and gt is not None, masks is not None, note) if legend \
+        else []
+    strip = 0 if not legend or empty else int(22 * max(1.0, 0.9 * thick)) * \
+        math.ceil(len(items) / 2) + 14
+    canvas = np.zeros((nrow * tile_h + strip, ncol * tile_w, 3), np.uint8)
     for k, name in enumerate(names):
         img = np.asarray(images[name])
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -285,12 +343,18 @@ def plot_camera_overlay(
         if masks is not None and name in masks:
             _tint_mask(tile, np.asarray(masks[name]))
         if gt is not None:
-            _draw_people(tile, cam, gt, GT_COLOUR, thick, height)
-        _draw_people(tile, cam, det, DETECTION_COLOUR, thick, height)
+            _draw_people(tile, cam, gt[gt_ok], GT_COLOUR, thick, height)
+            _draw_people(tile, cam, gt[~gt_ok], MISSED_COLOUR, thick, height)
+        _draw_people(tile, cam, det[det_ok], DETECTION_COLOUR, thick, height)
+        _draw_people(tile, cam, det[~det_ok], FALSE_COLOUR, thick, height)
         cv2.putText(tile, name, (6, 6 + 14 * thick), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * thick,
                     (255, 255, 255), thick, cv2.LINE_AA)
         r, c = divmod(k, ncol)
         canvas[r * tile_h:(r + 1) * tile_h, c * tile_w:(c + 1) * tile_w] = tile
+    if legend:
+        box = canvas[(nrow - 1) * tile_h:, (ncol - empty) * tile_w:] if empty else \
+            canvas[nrow * tile_h:]
+        _draw_legend(box, items, thick)
     if path is not None:
         from .imageio import write_image
 
@@ -298,12 +362,13 @@ def plot_camera_overlay(
     return canvas
 
 
-
 def _bev_width(ground: GroundArea, height: int) -> int:
-    """BEV width (pixels) that fills ``height`` for this ground's aspect: a wide ground
-    (MultiviewX, 25 x 16 m) drawn as narrow as a tall one crams its title and legend."""
+    """BEV width (pixels) whose picture comes out about ``height`` pixels tall (the
+    figure's height follows the ground's aspect, at most 3 : 1, plus 0.6 in for the
+    legend), so it is not scaled down beside the tiles and its text keeps its size."""
     gw, gh = ground.size
-    return max(300, int(round(height * max(2 / 3, gw / max(gh, 1e-6)))))
+    ratio = float(np.clip(gh / max(gw, 1e-6), 0.2, 3.0))
+    return max(360, int(round((height - 60) / ratio)))
 
 
 def plot_diagnosis(
@@ -316,21 +381,24 @@ def plot_diagnosis(
     masks: Mapping[str, np.ndarray] | None = None,
     title: str | None = None,
     max_width: int = 1400,
+    note: str | None = None,
 ) -> Path:
     """One picture of a frame set, for finding out why it went wrong: the camera tiles with
-    the segmented masks, projected detections (green) and GT (magenta) on the left, the
-    bird's-eye view (matched, missed, false positives) on the right.
+    the segmented masks, projected detections (green; false positives orange) and GT
+    (magenta; missed red) and their legend on the left, the bird's-eye view (matched,
+    missed, false positives) on the right.
 
     images: camera name -> (H, W, 3) uint8 RGB; detections_xy: (N, 2) metres; gt_xy:
-    optional (M, 2) metres; masks: optional camera name -> (h, w) int labels.
-    Returns the PNG path written.
+    optional (M, 2) metres; masks: optional camera name -> (h, w) int labels; note: a
+    legend line (e.g. why there are no masks). Returns the PNG path written.
     """
     import tempfile
 
     from .imageio import read_image, write_image
 
     tiles = plot_camera_overlay(images, calibration, detections_xy, None, gt_xy=gt_xy,
-                                max_width=max_width, masks=masks)
+                                max_width=max_width, masks=masks, errors=True, legend=True,
+                                note=note)
     with tempfile.TemporaryDirectory() as tmp:
         bev_path = Path(tmp) / "bev.png"
         plot_bev(np.zeros((0, 2)) if gt_xy is None else gt_xy, detections_xy,

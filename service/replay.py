@@ -458,7 +458,8 @@ def diagnosis_plot(ds: Dataset, frame: int, gt: np.ndarray, pred: np.ndarray, pa
 
     gt, pred: ``[frame, x, y, ...]`` rows, metres (this frame's are picked); masks: the
     detector's label images of this frame (``None``: tiles without masks); label: a title
-    prefix. An annotated frame's title counts its false positives and misses by cause.
+    prefix. An annotated frame's title counts its false positives and misses by cause;
+    without masks (over HTTP the service sends none) the legend says so.
     """
     from dchm.imageio import read_image
     from dchm.plotting import plot_diagnosis
@@ -471,9 +472,10 @@ def diagnosis_plot(ds: Dataset, frame: int, gt: np.ndarray, pred: np.ndarray, pa
                            gt_views=gt_views(ds, [frame]).get(frame))
         title += (f"; FP {sum(one.fp.values())}{_causes(one.fp)}, "
                   f"FN {sum(one.fn.values())}{_causes(one.fn)}")
-    if masks is None:
-        title += " (no masks)"
-    return plot_diagnosis(images, ds.calibration, p, path, gt_xy=g, masks=masks, title=title)
+    note = None if masks is not None else ("masks not shown: the service does not send "
+                                           "them (replay --local shows them)")
+    return plot_diagnosis(images, ds.calibration, p, path, gt_xy=g, masks=masks, title=title,
+                          note=note)
 
 
 def _plots(ds: Dataset, frames: list[int], gt: np.ndarray, pred: np.ndarray,

@@ -155,6 +155,25 @@ def test_overlay_tints_masks_and_diagnosis_puts_bev_beside(tmp_path: Path, look_
                          gt_xy=np.array([[2.0, 2.0]]), masks={"C1": mask}, title="f 1",
                          max_width=320)
     pic = read_image(out)
-    assert pic.shape[0] == 90 and pic.shape[1] > 320
-    assert _near(pic[:, :320], DETECTION_COLOUR).any()      # the tiles, detections drawn
+    assert pic.shape[0] > 90 and pic.shape[1] > 320         # tiles over a legend strip
+    tiles = pic[:90, :320]
+    # 2 m apart: the detection is a false positive and the person a miss, in the views too
+    assert _near(tiles, FALSE_COLOUR).any() and _near(tiles, MISSED_COLOUR).any()
+    assert not _near(tiles, DETECTION_COLOUR).any()
+    legend = pic[90:, :320]
+    for colour in (DETECTION_COLOUR, FALSE_COLOUR, GT_COLOUR, MISSED_COLOUR, MASK_COLOUR):
+        assert _near(legend, colour, tol=30).any(), colour
     assert _near(pic[:, 320:], MATCHED_COLOUR).any() or _near(pic[:, 320:], MISSED_COLOUR).any()
+
+
+def test_overlay_legend_fills_the_empty_cells(look_at_camera) -> None:
+    calib, images = _two_views(look_at_camera)
+    c3 = look_at_camera("C3", (10.0, 3.0, 2.5), (4.0, 3.0, 0.0), width=160, height=90,
+                        fx=110.0, fy=95.0)
+    three = Calibration((*calib.cameras, c3), calib.ground)
+    images = {**images, "C3": images["C1"]}
+    tiled = plot_camera_overlay(images, three, np.array([[4.0, 3.0]]), None, max_width=320,
+                                gt_xy=np.array([[4.1, 3.0]]), errors=True, legend=True)
+    assert tiled.shape == (180, 320, 3)         # 2 x 2 cells: no strip added
+    cell = tiled[90:, 160:]                     # the fourth cell: the legend, not black
+    assert not np.all(cell == 0) and _near(cell, DETECTION_COLOUR, tol=30).any()
