@@ -454,3 +454,15 @@ def test_a_frame_set_without_one_camera_runs_the_real_detector(video_scene: Path
     assert dets and dets_all and "detector_total" in timings
     assert all(set(v) <= {"C1", "C2", "C3"} for *_, v in dets)
     assert ("C1", "C2", "C3") in s._subsets  # built once, kept for the next sets
+
+
+def test_stream_figures_are_on_the_metrics_route() -> None:
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+
+    with TestClient(create_app(Settings(no_model=True))) as c:
+        text = c.get("/metrics").text
+    for name in ("dchm_streams_active", "dchm_stream_frames_read_total",
+                 "dchm_stream_latency_seconds"):
+        assert f"# TYPE {name}" in text, name
