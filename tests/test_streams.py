@@ -449,6 +449,11 @@ def test_a_frame_set_without_one_camera_runs_the_real_detector(video_scene: Path
     now = time.monotonic()
     frames = {c: Frame(1, now, time.time(), full[c]) for c in ("C1", "C2", "C3")}
     dets, timings = s._detect(FrameSetInput(frames, ["C4"], 0))
+    # The detector's learning state goes into the event where it reports one (registered
+    # backgrounds: fixed); a detector that reports none leaves the event without it.
+    ev = s._event(FrameSetInput(frames, ["C4"], 0), dets, timings)
+    assert s.last_learning is None or s.last_learning["state"] == "fixed"
+    assert ev.get("learning") == s.last_learning
     dets_all, _ = s._detect(FrameSetInput({**frames, "C4": Frame(1, now, time.time(),
                                                                  full["C4"])}, [], 0))
     assert dets and dets_all and "detector_total" in timings
