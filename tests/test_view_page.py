@@ -187,6 +187,20 @@ def test_live_page_shows_one_frame_set_legend_and_learning(
         blue = np.all(np.abs(img.astype(int) - (51, 153, 255)) < 30, axis=2)
         assert blue[:, 800:].sum() > 50, blue.sum()
         assert img[60:400, :700].mean() > 30
+        # Pictures the service no longer holds (here: every odd set's) are never replaced
+        # by another set's: those tiles say so and show the markers of their own set.
+        keep = StreamSession.frame_image
+        monkeypatch.setattr(StreamSession, "frame_image", lambda self, cam, fs:
+                            None if fs is not None and fs % 2 else keep(self, cam, fs))
+        dom = _chromium(["--dump-dom", page], tmp_path).stdout
+        attrs = dict(re.findall(r'data-([a-z-]+)="([^"]*)"', re.search(r"<body([^>]*)>",
+                                                                        dom).group(1)))
+        assert attrs.get("done") == "1" and int(attrs["gone"]) > 0, attrs
+        labels = re.findall(r'data-fs="(\d+)"><canvas[^>]*></canvas><span class="name"'
+                            r'[^>]*>([^<]*)</span>', dom)
+        assert len(labels) == 4 and {fs for fs, _ in labels} == {attrs["map-fs"]}
+        odd = int(attrs["map-fs"]) % 2 == 1
+        assert all(("(picture gone)" in label) == odd for _, label in labels), labels
         assert c.delete("/scenes/plaza/streams").status_code == 200
     if os.environ.get("DCHM_VIEW_SCREENSHOT"):
         shutil.copyfile(shot, os.environ["DCHM_VIEW_SCREENSHOT"])
