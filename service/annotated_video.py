@@ -202,9 +202,11 @@ class AnnotatedVideo:
         """One frame set: its answer and camera -> RGB frame."""
         self._trail(event)
         frame = compose_frame(self.layout, event, images, self.trails)
+        stdin = self._proc.stdin
         try:
-            assert self._proc.stdin is not None
-            self._proc.stdin.write(frame.tobytes())
+            if stdin is None or stdin.closed:
+                raise BrokenPipeError
+            stdin.write(frame.tobytes())
         except (BrokenPipeError, OSError):
             raise VideoError(f"ffmpeg stopped: {self._stderr()}") from None
         self.frames += 1

@@ -165,4 +165,6 @@ def test_live_page_routes_take_the_token_as_a_query_parameter() -> None:
         assert c.put("/scenes/x/view?token=s3cret", json={}).status_code == 401
     page = (__import__("pathlib").Path(__file__).resolve().parents[1] / "service" / "static"
             / "view.html").read_text()
-    assert "authed(`/scenes/${SCENE}/events`)" in page
+    # The page's event stream (an EventSource) carries the token in its URL; its fetches
+    # send the header (tests/test_view_page.py).
+    assert "/events` + (TOKEN ? `?token=${encodeURIComponent(TOKEN)}`" in page

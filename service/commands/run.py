@@ -35,6 +35,12 @@ import argparse
 import json
 import sys
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from dchm.datasets import Dataset
 
 HELP = ("stream per-camera video files or RTSP/HTTP URLs of a site through the detector and "
         "tracker (progress line; predictions, tracks and events files)")
@@ -153,9 +159,13 @@ class FrameNumbers:
         return self.frames[-1] + (k - len(self.frames) + 1) * self.step
 
 
-def score_lines(ds, frames_done: list[int], det_rows: list[tuple[float, float, float]],
-                track_rows) -> list[str]:  # ds: Dataset, track_rows: (N, 4+) array
-    """MODA and MOTA lines over the annotated frames of ``frames_done`` (none without)."""
+def score_lines(ds: Dataset, frames_done: list[int],
+                det_rows: list[tuple[float, float, float]], track_rows: np.ndarray
+                ) -> list[str]:
+    """MODA and MOTA lines over the annotated frames of ``frames_done`` (none without).
+
+    det_rows: ``(frame, x, y)`` per detection, metres; track_rows: (N, 4+) ``[frame, id,
+    x, y, ...]`` per reported track point."""
     import numpy as np
 
     from dchm.datasets import ground_truth_rows
