@@ -87,6 +87,17 @@ def test_run_stream_numbers_on_request(stepped: Path, tmp_path: Path,
                      str(out), "--frame-numbers", "stream", "--no-progress"]) == 0
     assert set(read_points(out)[:, 0].astype(int)) <= {0, 1, 2, 3}
     assert "MODA" not in capsys.readouterr().out  # stream numbers: not the GT's frames
+    # Videos of a part of the dataset: counted from --first-frame, on at its step past
+    # the end (frame 20 is not in the dataset, so 3 of its 4 annotated frames are scored).
+    jl = tmp_path / "t.jsonl"
+    assert cli_main(["run", "--dataset", str(stepped), "--sources",
+                     str(_sources(stepped, tmp_path)), "--depth", "cardboard",
+                     "--tracks-jsonl", str(jl), "--first-frame", "5", "--no-progress"]) == 0
+    assert [json.loads(s)["frame"] for s in jl.read_text().splitlines()] == [5, 10, 15, 20]
+    assert "score (3 of 4 annotated frames)" in capsys.readouterr().out
+    assert cli_main(["run", "--dataset", str(stepped), "--sources",
+                     str(_sources(stepped, tmp_path)), "--first-frame", "7"]) == 2
+    assert "--first-frame 7: not a frame of" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(shutil.which("ffmpeg") is None or shutil.which("ffprobe") is None,

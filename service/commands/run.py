@@ -13,8 +13,9 @@ progress line on stderr says frame sets done, skipped, people, tracks, latency a
 camera that is not live.
 
 **Frame numbers.** With ``--dataset`` and video files, a video's frame *k* is the dataset's
-*k*-th frame (``Dataset.frames``, e.g. Wildtrack's 0, 5, 10, ...; past its end the frames
-go on at the dataset's step), so the outputs are in the dataset's numbers and, where the
+*k*-th frame (``Dataset.frames``, e.g. Wildtrack's 0, 5, 10, ...; counted from
+``--first-frame`` for videos of a part of the dataset; past its end the frames go on at the
+dataset's step), so the outputs are in the dataset's numbers and, where the
 dataset has annotations, the run prints MODA / MODP (:func:`dchm.evaluation.evaluate_mod`,
 0.5 m) and MOTA / MOTP / ID switches (:func:`dchm.track_metrics.evaluate_mot`, 1 m) over
 the annotated frames it processed. Otherwise (``--frame-numbers stream``, live URLs) a
@@ -86,6 +87,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="dataset = a video's k-th frame is the dataset's k-th frame (the "
                         "default with --dataset and video files; scores the run where the "
                         "dataset has annotations); stream = the video's frame index")
+    p.add_argument("--first-frame", type=int, default=None, metavar="FRAME",
+                   help="dataset frame numbers: the dataset frame the videos start at "
+                        "(default: the dataset's first), for videos of a part of it")
     p.add_argument("--save-video", default=None, metavar="OUT.mp4",
                    help="write the camera tiles and the map per frame set (needs ffmpeg)")
     p.add_argument("--video-fps", type=float, default=None,
@@ -219,7 +223,14 @@ def run(args: argparse.Namespace) -> int:
         "dataset" if ds is not None and files else "stream")
     if numbering == "dataset" and ds is None:
         raise ValueError("--frame-numbers dataset needs --dataset")
-    number = FrameNumbers(ds.frames if numbering == "dataset" else None)
+    frames = None
+    if numbering == "dataset" and ds is not None:
+        first = ds.frames[0] if args.first_frame is None else args.first_frame
+        if first not in ds.frames:
+            raise ValueError(f"--first-frame {first}: not a frame of {ds.root} (frames "
+                             f"{ds.frames[0]}..{ds.frames[-1]})")
+        frames = ds.frames[ds.frames.index(first):]
+    number = FrameNumbers(frames)
     model = None
     if args.depth in (None, "onnx"):
         path = find_shipped_model()
