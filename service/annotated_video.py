@@ -58,11 +58,14 @@ def _circle(img: np.ndarray, c: tuple[float, float], r: int, colour: tuple[int, 
 
 
 def _text(img: np.ndarray, text: str, org: tuple[float, float], colour: tuple[int, int, int],
-          scale: float = 0.5) -> None:
-    """Text kept inside the picture (shifted left / down near an edge)."""
-    (w, h), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+          scale: float = 0.5, backdrop: bool = False) -> None:
+    """Text kept inside the picture (shifted left / down near an edge); ``backdrop``: on a
+    dark box, readable on any picture."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
     x = int(min(max(2, org[0]), img.shape[1] - w - 2))
     y = int(min(max(h + 2, org[1]), img.shape[0] - 3))
+    if backdrop:
+        cv2.rectangle(img, (x - 3, y - h - 3), (x + w + 3, y + base + 1), (0, 0, 0), -1)
     cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
@@ -127,7 +130,8 @@ def compose_frame(layout: _Layout, event: Mapping[str, Any],
             if d["track"] is None and p is not None:
                 _circle(tile, (p[0] * s, p[1] * s), 6, GREY, 1, False)
         state = "" if pic is not None else " (left out)"
-        _text(tile, f"{cam.name} - set {event['frame_set']}{state}", (4, 16), (255, 255, 255))
+        _text(tile, f"{cam.name} - set {event['frame_set']}{state}", (6, 18), (255, 255, 255),
+              backdrop=True)
     # The map.
     (gx0, gx1), (gy0, gy1) = cal.ground.x_range, cal.ground.y_range
     a, b = layout.map_px(gx0, gy1), layout.map_px(gx1, gy0)
