@@ -91,6 +91,35 @@ class SegmentationConfig:
         break).
     bg_seed_candidates: that consensus is anchored on at most this many evenly spaced
         frames (frames; more is slower, 12 covers a 25-frame seed).
+    bg_warmup: an online model (no registered background) is ``warming_up`` for its first
+        this many frame sets: it takes a sample from every frame (not every
+        ``bg_sample_every``) and recomputes its median after each (frame sets).
+    bg_trust_frames: a pixel's background is trusted once the pixel has been seen as
+        background (colour within ``fg_threshold`` of the model, not inside a person) in
+        this many frames (frames; the ``trusted`` fraction of the learning state).
+    bg_ready_trust: the state turns ``ready`` after the warm-up once every view has at
+        least this fraction of its pixels trusted (unitless, [0, 1]).
+    bg_max_foreground: a learning view (online, or registered with ``bg_adapt``) whose
+        foreground covers more than this fraction of the image is answered but not learned
+        from (a covered, blanked or grey camera).
+    bg_min_contrast: nor is a view whose pixel values' standard deviation is below this
+        (RGB units, 0-255): a uniform frame is a blanked feed, never the site.
+    bg_seed_boxes: the first frame of an online camera is its seed with the person boxes
+        found in it (:mod:`dchm.person_boxes`, the shipped model) filled in from around
+        them, so that people standing in view from the start are foreground at once.
+    bg_box_margin: on an online camera, when the frame's person boxes are known, only the
+        foreground within this many pixels of a box is kept out of the sample (pixels at
+        processing resolution): foreground far from every person, such as light on a glass
+        wall merged with a passer-by's blob, is learned. 0 = the boxes themselves (terrace-dev
+        cold start: MODA 77.2, against 76.8 with 8).
+    bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
+        (0 = no inpainting: the first frame is the seed as it is).
+    bg_ghost_min_edge: online models absorb ghosts at once: a foreground blob whose outline
+        is not a new edge of the frame (mean of ``max(0, |grad frame| - |grad background|)``
+        along its boundary below this, Sobel magnitude of grey levels;
+        :func:`dchm.segmentation.ghost_labels`) is floor the model still holds a departed
+        person on, changed light or a wrong guess; its pixels are learned from this frame
+        at once (0 = off: such blobs then fade over ``bg_max_masked`` samples).
     fg_threshold: colour distance ``|I - B|`` (RGB, 0-255 units, after gain correction)
         above which a pixel is a foreground candidate.
     noise_k: the threshold also grows to this many times the frame's median colour distance
@@ -124,6 +153,15 @@ class SegmentationConfig:
     bg_max_masked: int = 15
     bg_seed_tolerance: float = 15.0
     bg_seed_candidates: int = 12
+    bg_warmup: int = 10
+    bg_trust_frames: int = 3
+    bg_ready_trust: float = 0.9
+    bg_max_foreground: float = 0.6
+    bg_min_contrast: float = 3.0
+    bg_seed_boxes: bool = True
+    bg_seed_inpaint: int = 5
+    bg_box_margin: int = 0
+    bg_ghost_min_edge: float = 12.0
     fg_threshold: float = 15.0
     noise_k: float = 2.5
     noise_smoothing: float = 0.1
@@ -149,6 +187,17 @@ class SegmentationConfig:
         _num(self, "bg_max_masked", 0, 65535, integer=True)
         _num(self, "bg_seed_tolerance", 0, 442, lo_open=True)
         _num(self, "bg_seed_candidates", 1, 1000, integer=True)
+        _num(self, "bg_warmup", 0, 100000, integer=True)
+        _num(self, "bg_trust_frames", 1, 255, integer=True)
+        _num(self, "bg_ready_trust", 0, 1)
+        _num(self, "bg_max_foreground", 0, 1, lo_open=True)
+        _num(self, "bg_min_contrast", 0, 255)
+        if not isinstance(self.bg_seed_boxes, bool):
+            raise ConfigError(f"SegmentationConfig.bg_seed_boxes: expected a bool, got "
+                              f"{self.bg_seed_boxes!r}")
+        _num(self, "bg_seed_inpaint", 0, 50, integer=True)
+        _num(self, "bg_box_margin", 0, 1000, integer=True)
+        _num(self, "bg_ghost_min_edge", 0, 10000)
         if not isinstance(self.bg_adapt, bool):
             raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "
                               f"{self.bg_adapt!r}")

@@ -35,6 +35,7 @@ is in :meth:`StreamSession.status` (``GET /scenes/{id}/streams``, ``/health``).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import re
 import threading
@@ -54,6 +55,7 @@ from dchm.geometry import in_image, project
 from dchm.tracking import Tracker, TrackerConfig
 
 from .forms import Parts
+from .learning import LearnRequest, OrderKey
 from .runtime import Prepared, Runtime, ServiceInputError, run_detector
 from .state import SceneState
 from .stream_metrics import STREAM_STATS
@@ -76,6 +78,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 URL_SCHEMES = ("rtsp", "rtsps", "http", "https")
+_SESSION_IDS = itertools.count(1)  # order clocks of stream sessions (service.learning)
 CameraState = Literal["connecting", "live", "stalled", "reconnecting", "ended", "failed"]
 
 
@@ -439,9 +442,9 @@ class StreamSession:
     frame_sets: processed sets; skipped: sets passed over; latencies_ms: the last 512
     frame-to-answer times; last_event: the newest answer; last_images: camera -> RGB of
     the newest processed set; recent_images: the last :attr:`FRAME_SETS_KEPT` sets' (the
-    live page's tiles, ``GET .../streams/frames/{camera}.jpg?fs=N``); last_learning: the
-    learning state of the scene's background model the detector reported with the newest
-    set (``None`` while the detector reports none).
+    live page's tiles, ``GET .../streams/frames/{camera}.jpg?fs=N``); learning: the
+    learning state of the scene's background model after the newest set (``None`` for a
+    detector without one), in every event.
     """
 
     LATENCY_WINDOW = 512
@@ -488,12 +491,16 @@ class StreamSession:
         #: frames that belong to the answer it shows.
         self.recent_images: deque[tuple[int, dict[str, np.ndarray]]] = deque(
             maxlen=self.FRAME_SETS_KEPT)
-        self.last_learning: dict[str, Any] | None = None
         self.started = time.time()
         self._halt = threading.Event()
         self._last_key: float | None = None
         self._t0 = time.monotonic()
         self._subsets: dict[tuple[str, ...], Prepared] = {}
+        #: this session's order clock for the scene's learned state (service.learning):
+        #: frame sets are learned in the session's own order (frame index / stream time)
+        self.clock = f"stream:{next(_SESSION_IDS)}"
+        #: the scene's learning state after the last frame set (LearningState.to_dict())
+        self.learning: dict[str, Any] | None = None
         self._thread = threading.Thread(target=self._run, name=f"dchm-stream-{scene.scene_id}",
                                         daemon=True)
 
@@ -637,13 +644,16 @@ class StreamSession:
         from .detection import detect_parts
 
         t0 = time.perf_counter()
+        # the key _group gave this set (None when called on a set it did not group)
+        learn = (LearnRequest(OrderKey(self.clock, self._last_key))
+                 if self._last_key is not None else None)
         if not fs.missing:
             # Every camera: the request path itself (the frames as lossless PNG parts).
             files = {c: _png(f.image) for c, f in fs.frames.items()}
             encode_ms = (time.perf_counter() - t0) * 1000.0
             res = detect_parts(self.runtime, Parts(fields={"scene": self.scene.scene_id},
-                                                   files=files))
-            self.last_learning = learning_dict(getattr(res, "learning", None))
+                                                   files=files), learn)
+            self.learning = res.learning
             return ([_plain(d) for d in res.detections],
                     {"encode": round(encode_ms, 3), **res.timings_ms})
         # Some cameras left out: their subset's detector on the frames as they are (scaled
@@ -658,8 +668,9 @@ class StreamSession:
                 img = cv2.resize(img, (w // f, h // f), interpolation=cv2.INTER_AREA)
             images[c] = img
         prep_ms = (time.perf_counter() - t0) * 1000.0
-        out = run_detector(prepared.detector, images, None, None, prepared.lock)
-        self.last_learning = learning_dict(getattr(out, "learning", None))
+        out = run_detector(prepared.detector, images, None, None, prepared.lock,
+                           request=learn, order=prepared.order)
+        self.learning = out.learning
         tm = {"decode": round(prep_ms, 3)}
         tm.update({("detector_total" if k == "total" else k): round(v, 3)
                    for k, v in out.timings_ms.items()})
@@ -695,8 +706,7 @@ class StreamSession:
                                                    self._t0), 6),
                 "cameras": sorted(fs.frames), "missing": fs.missing, "detections": det_out,
                 "tracks": tracks, "timings_ms": timings, "skipped": fs.skipped,
-                "skipped_total": self.skipped,
-                **({"learning": self.last_learning} if self.last_learning else {})}
+                "skipped_total": self.skipped, "learning": self.learning}
 
     # -- the loop -------------------------------------------------------------------------
     def _run(self) -> None:
@@ -791,20 +801,6 @@ def _plain(d: Any) -> tuple[float, float, float, list[str]]:
     else:
         x, y, c, v = d.x, d.y, d.confidence, d.views
     return float(x), float(y), float(c), [str(n) for n in v]
-
-
-def learning_dict(learning: Any) -> dict[str, Any] | None:
-    """The detector's learning state as the event's ``learning`` object (``state``,
-    ``frames_seen``, ``frames_needed``, ``trusted``), from a dict or an object with
-    ``to_dict()`` or those attributes; ``None`` when the detector reports none."""
-    if learning is None:
-        return None
-    if isinstance(learning, Mapping):
-        return dict(learning)
-    if hasattr(learning, "to_dict"):
-        return dict(learning.to_dict())
-    keys = ("state", "frames_seen", "frames_needed", "trusted")
-    return {k: getattr(learning, k) for k in keys if hasattr(learning, k)} or None
 
 
 def first_camera(fs: FrameSetInput) -> str:

@@ -25,7 +25,7 @@ from fastapi.testclient import TestClient
 
 from service.core.config import Settings
 from service.main import create_app
-from service.streams import StreamSession, learning_dict
+from service.streams import StreamSession
 
 CHROMIUM = next((p for p in (shutil.which(n) for n in ("chromium", "chromium-browser",
                                                          "google-chrome")) if p), None)
@@ -35,8 +35,8 @@ needs_chromium = pytest.mark.skipif(
 
 FRAMES = 4  # frame sets the page shows before it stops listening (a still picture)
 TOKEN = "page-token-1234"
-#: What the test makes the detector report (the producer is the detector's; the page only
-#: shows what the event carries).
+#: The learning state the test puts into the events (a scene that is still warming up; the
+#: page only shows what the event carries).
 LEARNING = {"state": "warming_up", "frames_seen": 3, "frames_needed": 25,
             "trusted": {"C1": 1.0, "C2": 0.5, "C3": 0.25, "C4": 0.0}}
 BADGE = "learning the site: 3/25 frame sets; trust C1 1.00 C2 0.50 C3 0.25 C4 0.00"
@@ -103,14 +103,6 @@ def test_frames_route_answers_only_the_set_asked_for() -> None:
         assert c.get(url.format("C2"), params={"fs": 5}).status_code == 404  # not in set 5
 
 
-def test_learning_state_is_copied_as_given() -> None:
-    assert learning_dict(None) is None
-    assert learning_dict(LEARNING) == LEARNING
-    assert learning_dict(SimpleNamespace(to_dict=lambda: LEARNING)) == LEARNING
-    assert learning_dict(SimpleNamespace(**LEARNING)) == LEARNING
-    assert learning_dict(object()) is None
-
-
 # -- the page in Chromium -----------------------------------------------------------------------
 def _chromium(args: list[str], tmp: Path) -> subprocess.CompletedProcess:
     """Headless Chromium, its own profile folder, bounded to 90 s. ``--virtual-time-budget``
@@ -128,7 +120,6 @@ def test_live_page_shows_one_frame_set_legend_and_learning(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import httpx
 
-    import service.streams
     from dchm.datasets import Dataset
     from dchm.simulation import SceneConfig, write_scene, write_videos
     from service.replay import HttpBackend, ReplayOptions
@@ -139,7 +130,14 @@ def test_live_page_shows_one_frame_set_legend_and_learning(
                                   seed=3))
     write_videos(root, fps=2.0)
     monkeypatch.setenv("DCHM_STREAM_FILES_DIR", str(root / "videos"))
-    monkeypatch.setattr(service.streams, "learning_dict", lambda _: dict(LEARNING))
+    # The learning state the page must show, put into every event as the detector would.
+    event = StreamSession._event
+
+    def with_learning(self: StreamSession, *args, **kw):  # type: ignore[no-untyped-def]
+        self.learning = dict(LEARNING)
+        return event(self, *args, **kw)
+
+    monkeypatch.setattr(StreamSession, "_event", with_learning)
     ds = Dataset.open(root)
     auth = {"Authorization": f"Bearer {TOKEN}"}
     with serve_in_thread(Settings(port=0, no_model=True, auth_token=TOKEN)) as url, \
