@@ -441,10 +441,16 @@ class StreamSession:
     ----------
     frame_sets: processed sets; skipped: sets passed over; latencies_ms: the last 512
     frame-to-answer times; last_event: the newest answer; last_images: camera -> RGB of
-    the newest processed set (the live page's tiles); recent_images: the last 8 sets'.
+    the newest processed set; recent_images: the last :attr:`FRAME_SETS_KEPT` sets' (the
+    live page's tiles, ``GET .../streams/frames/{camera}.jpg?fs=N``); learning: the
+    learning state of the scene's background model after the newest set (``None`` for a
+    detector without one), in every event.
     """
 
     LATENCY_WINDOW = 512
+    #: Processed frame sets whose pictures are kept for the live page (each costs one RGB
+    #: frame per camera: 8 sets of 4 cameras at 1920 x 1080 are about 200 MB).
+    FRAME_SETS_KEPT = 8
 
     def __init__(self, runtime: Runtime, scene: SceneState, sources: Mapping[str, str],
                  options: StreamOptions | None = None,
@@ -483,7 +489,8 @@ class StreamSession:
         self.last_images: dict[str, np.ndarray] = {}
         #: (frame set id, camera -> RGB) of the last few sets, so a page can fetch the
         #: frames that belong to the answer it shows.
-        self.recent_images: deque[tuple[int, dict[str, np.ndarray]]] = deque(maxlen=8)
+        self.recent_images: deque[tuple[int, dict[str, np.ndarray]]] = deque(
+            maxlen=self.FRAME_SETS_KEPT)
         self.started = time.time()
         self._halt = threading.Event()
         self._last_key: float | None = None
@@ -764,6 +771,17 @@ class StreamSession:
         return {"p50": round(float(np.percentile(lat, 50)), 3),
                 "p95": round(float(np.percentile(lat, 95)), 3),
                 "max": round(float(lat.max()), 3)}
+
+    def frame_image(self, camera: str, frame_set: int | None) -> np.ndarray | None:
+        """Camera ``camera``'s RGB frame of processed set ``frame_set`` while it is one of
+        the last :attr:`FRAME_SETS_KEPT` (``None`` = the newest set's); ``None`` when that
+        set is no longer kept or the camera was not in it (never another set's frame)."""
+        if frame_set is None:
+            return self.last_images.get(camera)
+        for k, imgs in list(self.recent_images):
+            if k == frame_set:
+                return imgs.get(camera)
+        return None
 
     def status(self) -> dict[str, Any]:
         now = time.monotonic()

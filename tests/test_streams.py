@@ -343,7 +343,7 @@ def test_stream_api_events_health_and_detect_echo(live) -> None:
         assert st["state"] == "running" and st["frame_sets"] >= 2
         page = c.get("/scenes/s1/view")
         assert page.status_code == 200 and 'const SCENE = "s1"' in page.text
-        assert "http" not in page.text.split("<script>")[1].split("fetch(")[0]  # no CDN
+        assert "http" not in page.text  # no CDN: everything from this service
         # POST /detect echoes the frame set id and timestamp.
         png = cv2.imencode(".png", np.zeros((H, W, 3), np.uint8))[1].tobytes()
         files = [(n, (f"{n}.png", png, "image/png")) for n in cal.names]
@@ -449,8 +449,24 @@ def test_a_frame_set_without_one_camera_runs_the_real_detector(video_scene: Path
     now = time.monotonic()
     frames = {c: Frame(1, now, time.time(), full[c]) for c in ("C1", "C2", "C3")}
     dets, timings = s._detect(FrameSetInput(frames, ["C4"], 0))
+    # The learning state of the cameras' detector goes into the event.
+    ev = s._event(FrameSetInput(frames, ["C4"], 0), dets, timings)
+    assert s.learning is not None and s.learning["state"] in ("warming_up", "ready", "fixed")
+    assert ev["learning"] == s.learning and set(ev["learning"]["trusted"]) == set(frames)
     dets_all, _ = s._detect(FrameSetInput({**frames, "C4": Frame(1, now, time.time(),
                                                                  full["C4"])}, [], 0))
     assert dets and dets_all and "detector_total" in timings
     assert all(set(v) <= {"C1", "C2", "C3"} for *_, v in dets)
     assert ("C1", "C2", "C3") in s._subsets  # built once, kept for the next sets
+
+
+def test_stream_figures_are_on_the_metrics_route() -> None:
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+
+    with TestClient(create_app(Settings(no_model=True))) as c:
+        text = c.get("/metrics").text
+    for name in ("dchm_streams_active", "dchm_stream_frames_read_total",
+                 "dchm_stream_latency_seconds"):
+        assert f"# TYPE {name}" in text, name
