@@ -73,6 +73,21 @@ def model_file(folder: str | Path, name: object) -> Path:
     return Path(folder) / f"{name}.onnx"
 
 
+def card_task(card: Path) -> str | None:
+    """The ``task`` a model card names (``"depth"`` when it names none: depth cards have
+    no task field), or ``None`` when the card cannot be read."""
+    try:
+        import json
+
+        data = json.loads(card.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict):
+        return None
+    task = data.get("task", "depth")
+    return task if isinstance(task, str) else None
+
+
 def is_depth_card(card: Path) -> bool:
     """Whether a model card describes a depth network (cards of other models, such as the
     person-box detector, name their ``task``; depth cards have none or ``"depth"``)."""

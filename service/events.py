@@ -16,18 +16,49 @@ from __future__ import annotations
 import asyncio
 import json
 import threading
+import weakref
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-__all__ = ["EventBus", "format_sse", "install", "uninstall", "pop_frame_set"]
+__all__ = ["EventBus", "Subscription", "TooManySubscribers", "format_sse", "install",
+           "uninstall", "pop_frame_set"]
+
+
+class TooManySubscribers(RuntimeError):
+    """A scene's (or the service's) subscriber cap is reached (answered 503)."""
+
+
+class Subscription:
+    """One subscriber's place on the bus: ``queue`` gets the scene's answers. Taken by
+    :meth:`EventBus.reserve` (counted at once, so a cap holds however many requests
+    come together), given back by :meth:`close` (idempotent; also when collected)."""
+
+    def __init__(self, bus: EventBus, scene: str) -> None:
+        self.bus = bus
+        self.scene = scene
+        self.queue: asyncio.Queue = asyncio.Queue(bus.queue_size)
+        self.entry = (scene, asyncio.get_running_loop(), self.queue)
+        self._closed = False
+        weakref.finalize(self, bus._remove, self.entry)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.bus._remove(self.entry)
 
 
 class EventBus:
-    """Per-scene fan-out of stream answers to asyncio subscribers (thread-safe publish)."""
+    """Per-scene fan-out of stream answers to asyncio subscribers (thread-safe publish).
 
-    def __init__(self, queue_size: int = 32) -> None:
+    ``max_per_scene`` / ``max_total``: subscribers of one scene / of the bus.
+    """
+
+    def __init__(self, queue_size: int = 32, max_per_scene: int = 8,
+                 max_total: int = 64) -> None:
         self.queue_size = int(queue_size)
+        self.max_per_scene = int(max_per_scene)
+        self.max_total = int(max_total)
         self._subs: list[tuple[str, asyncio.AbstractEventLoop, asyncio.Queue]] = []
         self._lock = threading.Lock()
         self.last: dict[str, dict[str, Any]] = {}  # newest answer per scene
@@ -46,24 +77,45 @@ class EventBus:
             except RuntimeError:  # that loop is closed: the subscriber is gone
                 pass
 
+    def forget(self, scene: str) -> None:
+        """Drop what is kept of a scene (its newest answer): the scene was deleted."""
+        self.last.pop(scene, None)
+
     def _offer(self, q: asyncio.Queue, event: dict[str, Any]) -> None:
         if q.full():
             q.get_nowait()
             self.dropped += 1
         q.put_nowait(event)
 
+    def reserve(self, scene: str) -> Subscription:
+        """A place for one subscriber of ``scene`` (call on the event loop that reads it);
+        raises :class:`TooManySubscribers` when a cap is reached."""
+        with self._lock:
+            total = len(self._subs)
+            here = sum(1 for s, _, _ in self._subs if s == scene)
+            if here >= self.max_per_scene:
+                raise TooManySubscribers(f"scene {scene!r} has {here} event subscribers "
+                                         f"(setting DCHM_STREAM_MAX_SUBSCRIBERS_PER_SCENE)")
+            if total >= self.max_total:
+                raise TooManySubscribers(f"{total} event subscribers in all (setting "
+                                         "DCHM_STREAM_MAX_SUBSCRIBERS)")
+            sub = Subscription(self, scene)
+            self._subs.append(sub.entry)
+        return sub
+
+    def _remove(self, entry: tuple[str, asyncio.AbstractEventLoop, asyncio.Queue]) -> None:
+        with self._lock:
+            if entry in self._subs:
+                self._subs.remove(entry)
+
     @asynccontextmanager
     async def subscribe(self, scene: str) -> AsyncIterator[asyncio.Queue]:
         """``async with bus.subscribe(scene) as q: ev = await q.get()``."""
-        q: asyncio.Queue = asyncio.Queue(self.queue_size)
-        entry = (scene, asyncio.get_running_loop(), q)
-        with self._lock:
-            self._subs.append(entry)
+        sub = self.reserve(scene)
         try:
-            yield q
+            yield sub.queue
         finally:
-            with self._lock:
-                self._subs.remove(entry)
+            sub.close()
 
     def subscribers(self, scene: str | None = None) -> int:
         with self._lock:
@@ -106,15 +158,20 @@ def pop_frame_set(parts: Any, received: float) -> tuple[str | None, float]:
     return fs, t
 
 
-def install(app: Any, runtime: Any) -> None:
-    """Attach a stream manager and an event bus to ``app.state`` (the lifespan's start)."""
-    from .streams import StreamManager
+def install(app: Any, runtime: Any, settings: Any | None = None) -> None:
+    """Attach a stream manager and an event bus to ``app.state`` (the lifespan's start)
+    and start again the streams the scene store kept. ``settings``: the
+    :class:`~service.streams.StreamSettings` (default: from the environment)."""
+    from .streams import StreamManager, StreamSettings
 
-    bus = EventBus()
-    manager = StreamManager(runtime)
+    settings = settings or StreamSettings()
+    bus = EventBus(max_per_scene=settings.max_subscribers_per_scene,
+                   max_total=settings.max_subscribers)
+    manager = StreamManager(runtime, settings)
     manager.listeners.append(bus.publish)
     app.state.events = bus
     app.state.streams = manager
+    manager.restore()
 
 
 def uninstall(app: Any) -> None:

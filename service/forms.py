@@ -88,6 +88,9 @@ def parse_calibration(text: str | bytes | Mapping[str, Any], limits: Settings) -
     The raw JSON is checked first (nesting, number sizes, camera count, image sizes, types),
     so nothing large is built from a bad calibration; then values no real camera has.
     """
+    if not isinstance(text, Mapping) and len(text) > limits.max_field_bytes:
+        raise ServiceInputError(f"bad calibration: {len(text)} bytes, more than the limit of "
+                                f"{limits.max_field_bytes} (setting max_field_bytes)")
     d = text if isinstance(text, Mapping) else parse_json(
         text, "bad calibration", max_depth=limits.max_json_depth)
     check_calibration_dict(d, max_cameras=limits.max_cameras,

@@ -33,6 +33,7 @@ from .metrics import Metrics
 from .middleware import RequestLimitsMiddleware
 from .runtime import Runtime
 from .stream_metrics import STREAM_STATS
+from .streams import StreamSettings
 
 __all__ = ["create_app", "app"]
 
@@ -55,14 +56,16 @@ def _swagger_assets() -> Path | None:
     return Path(swagger_ui_path)
 
 
-def create_app(settings: Settings | None = None, runtime: Runtime | None = None) -> FastAPI:
-    """Build the app. ``runtime`` (tests) replaces the one the lifespan would load."""
+def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
+               stream_settings: StreamSettings | None = None) -> FastAPI:
+    """Build the app. ``runtime`` (tests) replaces the one the lifespan would load;
+    ``stream_settings`` the ``DCHM_STREAM_*`` environment."""
     settings = settings or (runtime.settings if runtime else Settings())
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.runtime = runtime or Runtime.start(settings)
-        install_streams(app, app.state.runtime)
+        install_streams(app, app.state.runtime, stream_settings)
         yield
         uninstall_streams(app)
         app.state.runtime = None

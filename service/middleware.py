@@ -1,15 +1,18 @@
 """The request edge as one pure ASGI middleware, in this order:
 
 1. **Authentication**: with ``Settings.auth_token`` set, every route but ``/health`` needs
-   ``Authorization: Bearer <token>`` (401 otherwise).
+   ``Authorization: Bearer <token>`` (the scheme in any case, RFC 9110; 401 otherwise).
 2. **Size**: a ``Content-Length`` above ``max_request_bytes`` is answered 413 at once.
 3. **Body**: a request with a body (POST, PUT, PATCH) is read *whole*, counted (413 past
    the limit) and within ``body_timeout_s`` (408 otherwise), *before* a detection slot is
-   taken, so slow or stalled senders hold no slot.
+   taken, so slow or stalled senders hold no slot. At most ``max_reading`` bodies are
+   read at once (503 beyond), at most ``max_reading_per_client`` of one client address
+   (429 beyond), so one trickling client cannot take every place.
 4. **Admission** (``POST /detect`` and ``PUT /scenes/{id}``): when ``workers + max_queue``
    requests are already admitted the answer is 503 with ``Retry-After``.
 5. **Access log and metrics**: one log line per request (client, method, path, status,
-   bytes, milliseconds; never the body or the query) and the request counters.
+   bytes, milliseconds; never the body or the query; control and non-ASCII characters of
+   the path escaped, so a path cannot forge a line) and the request counters.
 """
 
 from __future__ import annotations
@@ -41,6 +44,30 @@ _PAGE_PATH = re.compile(r"^/scenes/[A-Za-z0-9_-]{1,64}(/view|/events|/streams/fr
 OPEN_PATHS = ("/health",)
 
 
+_UNPRINTABLE = re.compile(r'[^\x20-\x7e]|[\\"]')
+
+
+def printable(text: str, limit: int = 200) -> str:
+    """``text`` for one log line: at most ``limit`` characters, every character outside
+    printable ASCII (CR, LF, NUL, non-ASCII), the quote and the backslash escaped
+    (``\\x0a``, ``\\x22``)."""
+    def esc(m: re.Match[str]) -> str:
+        c = m.group(0)
+        if c == "\\":
+            return "\\\\"
+        return "\\x22" if c == '"' else c.encode("unicode_escape").decode("ascii")
+    return _UNPRINTABLE.sub(esc, text[:limit])
+
+
+def bearer(header: bytes) -> bytes | None:
+    """The credentials of an ``Authorization: Bearer <token>`` header (the scheme
+    compared without case, RFC 9110 section 11.1), or ``None``."""
+    scheme, _, rest = header.strip().partition(b" ")
+    if scheme.lower() != b"bearer":
+        return None
+    return rest.strip()
+
+
 def _admitted(method: str, path: str) -> bool:
     return (method == "POST" and path == "/detect") or (
         method == "PUT" and path.startswith("/scenes/"))
@@ -62,6 +89,8 @@ class RequestLimitsMiddleware:
         self.app = app
         self.get_runtime = get_runtime
         self.metrics = metrics
+        #: client address -> bodies being read (the event loop's only: no lock needed)
+        self.reading: dict[str, int] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -90,8 +119,9 @@ class RequestLimitsMiddleware:
             self.metrics.observe_request(path, method, status, seconds)
         if runtime is None or runtime.settings.access_log:
             client = scope.get("client") or ("-", 0)
-            access_log.info('%s "%s %s" %d %dB %.1fms', client[0], method, path[:200], status,
-                            nbytes, seconds * 1000.0)
+            access_log.info('%s "%s %s" %d %dB %.1fms', printable(str(client[0]), 64),
+                            printable(str(method), 16), printable(str(path)), status, nbytes,
+                            seconds * 1000.0)
 
     def _refuse(self, reason: str) -> None:
         if self.metrics is not None:
@@ -118,15 +148,15 @@ class RequestLimitsMiddleware:
 
         token = settings.auth_token
         if token is not None and path not in OPEN_PATHS:
-            given = headers.get(b"authorization", b"")
-            want = b"Bearer " + token.get_secret_value().encode()
+            given = bearer(headers.get(b"authorization", b"")) or b""
+            want = token.get_secret_value().encode()
             if method == "GET" and _PAGE_PATH.match(path):
                 # the live page's own requests: a browser's EventSource and <img> cannot
                 # set headers, so these GETs may carry ?token= instead
                 q = parse_qs((scope.get("query_string") or b"").decode("latin-1"))
                 if q.get("token"):
-                    given = b"Bearer " + q["token"][0].encode()
-            if not hmac.compare_digest(given, want):
+                    given = q["token"][0].encode()
+            if not given or not hmac.compare_digest(given, want):
                 await self._json(send, 401, "missing or wrong bearer token (Authorization: "
                                  "Bearer <token>)", "unauthorized",
                                  [(b"www-authenticate", b"Bearer")])
@@ -151,12 +181,20 @@ class RequestLimitsMiddleware:
         replay = receive
         if method in ("POST", "PUT", "PATCH"):
             admission = runtime.admission
+            who = str((scope.get("client") or ("-", 0))[0])
+            retry = str(settings.retry_after_s)
+            if self.reading.get(who, 0) >= settings.max_reading_per_client:
+                await self._json(send, 429, f"this client already has "
+                                 f"{settings.max_reading_per_client} request bodies being read "
+                                 "(setting max_reading_per_client); retry later",
+                                 "busy_client", [(b"retry-after", retry.encode())])
+                return
             if not admission.reading_enter(settings.max_reading):
-                retry = str(settings.retry_after_s)
                 await self._json(send, 503, f"busy: {settings.max_reading} request bodies "
                                  "being read (setting max_reading); retry later", "busy_reading",
                                  [(b"retry-after", retry.encode())])
                 return
+            self.reading[who] = self.reading.get(who, 0) + 1
             try:
                 with anyio.fail_after(settings.body_timeout_s):
                     body = await self._read_body(receive, limit)
@@ -173,6 +211,9 @@ class RequestLimitsMiddleware:
                 return
             finally:
                 admission.reading_leave()
+                left = self.reading.pop(who, 1) - 1
+                if left > 0:
+                    self.reading[who] = left
             replay = _replaying(body, receive)
 
         admitted = False

@@ -29,11 +29,12 @@ import anyio.to_thread
 import numpy as np
 
 from dchm.calibration import Calibration
-from dchm.models import ModelNameError, available_models, model_file
+from dchm.models import ModelNameError, available_models, card_task, model_file
 
 from .core.config import Settings
 from .errors import CapacityFull, ServiceInputError, UnknownModel
-from .state import InMemorySceneStore, SceneState, SceneStore
+from .persistence import open_store
+from .state import SceneState, SceneStore
 from .validation import scene_memory_bytes
 
 if TYPE_CHECKING:
@@ -245,8 +246,26 @@ class ModelRegistry:
         if default is not None:
             self._loaded[Path(default.path).stem] = default
 
-    def available(self) -> list[str]:
-        return available_models(self.folder)
+    def available(self, task: str | None = None) -> list[str]:
+        """Model names of the folder; ``task``: only those whose card names it."""
+        names = available_models(self.folder)
+        if task is None:
+            return names
+        return [n for n in names if card_task(self.folder / f"{n}.json") == task]
+
+    def _file(self, name: str, task: str, field: str) -> Path:
+        """The ONNX file of a model of ``task`` (its card says so), or :class:`UnknownModel`
+        naming ``field``; nothing is loaded."""
+        try:
+            path = model_file(self.folder, name)
+        except ModelNameError as exc:
+            raise UnknownModel(f"field {field!r}: {exc}") from None
+        got = card_task(path.with_suffix(".json"))
+        if got != task:
+            raise UnknownModel(f"field {field!r}: model {name!r} is a {got or 'unreadable'} "
+                               f"model, not a {task} model; {task} models of the folder: "
+                               f"{self.available(task)}")
+        return path
 
     def loaded(self) -> dict[str, ModelInfo]:
         with self._lock:
@@ -256,10 +275,7 @@ class ModelRegistry:
         """The model named ``name`` (``None``: the default), loading it once."""
         if name is None:
             return self.default
-        try:
-            path = model_file(self.folder, name)
-        except ModelNameError as exc:
-            raise UnknownModel(f"field 'depth_model': {exc}") from None
+        path = self._file(name, "depth", "depth_model")
         with self._lock:
             info = self._loaded.get(name)
             if info is None:
@@ -271,11 +287,9 @@ class ModelRegistry:
             return info
 
     def segmentation_file(self, name: str) -> Path:
-        """An ONNX segmentation model of the folder by name (``<name>.onnx``)."""
-        try:
-            return model_file(self.folder, name)
-        except ModelNameError as exc:
-            raise UnknownModel(f"field 'segmentation_model': {exc}") from None
+        """An ONNX segmentation model of the folder by name (``<name>.onnx``, its card
+        naming ``"task": "segmentation"``)."""
+        return self._file(name, "segmentation", "segmentation_model")
 
 
 # -- the seam to the detector core ---------------------------------------------------------
@@ -500,7 +514,8 @@ class Runtime:
         #: name of the person-box model preloaded by :meth:`start` (``None``: not loaded
         #: yet; detectors then load it at first need)
         self.person_boxes: str | None = None
-        self.store: SceneStore = store or InMemorySceneStore(settings.max_scenes)
+        self.store: SceneStore = store if store is not None else \
+            open_store(settings.state_dir, settings.max_scenes)
         self.admission = Admission(settings.workers, settings.max_queue)
         self._detectors: dict[str, Prepared] = {}
         self._adhoc: OrderedDict[str, Prepared] = OrderedDict()
@@ -527,6 +542,8 @@ class Runtime:
             log.info("loaded depth model %s (%s)", model.name, path)
         runtime = cls(settings, model)
         log.info("model folder %s: %s", runtime.models.folder, runtime.models.available())
+        if len(runtime.store):
+            log.info("scenes restored from %s: %s", settings.state_dir, runtime.restore())
         runtime.person_boxes = preload_person_boxes()
         return runtime
 
@@ -631,6 +648,25 @@ class Runtime:
         with self._lock:
             self._detectors[stored.scene_id] = prepared
         return stored
+
+    def restore(self) -> list[str]:
+        """Build the detectors of the scenes the store brought back (a restart), counting
+        their memory as a registration would; a scene that cannot be built now (its model
+        gone) is logged and built, or refused, at first use. Returns the scenes built."""
+        built = []
+        for sid in self.store.ids():
+            scene = self.store.get(sid)
+            if scene is None:
+                continue
+            try:
+                prepared = self._build_scene(scene, memory_key=f"scene:{sid}")
+            except Exception as exc:  # noqa: BLE001 - one bad scene must not stop the start
+                log.warning("stored scene %s not rebuilt: %s", sid, exc)
+                continue
+            with self._lock:
+                self._detectors[sid] = prepared
+            built.append(sid)
+        return built
 
     def detector_for(self, scene: SceneState) -> Prepared:
         """The scene's detector, built on first use and cached per scene revision."""

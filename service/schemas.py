@@ -38,7 +38,11 @@ class ModelSummary(BaseModel):
 class ModelFolder(BaseModel):
     folder: str = Field(..., description="the service's model folder (models are chosen "
                         "from it by name)")
-    available: list[str] = Field(..., description="model names in the folder (with a card)")
+    available: list[str] = Field(..., description="depth models in the folder (with a "
+                                 "depth card): what 'depth_model' may name")
+    others: dict[str, str] = Field(default_factory=dict, description="the folder's other "
+                                   "models and the task their card names (segmentation "
+                                   "models: what 'segmentation_model' may name)")
     loaded: list[str] = Field(..., description="models loaded (each once, shared by scenes)")
 
 

@@ -11,7 +11,7 @@ from contextlib import contextmanager
 
 from .core.config import Settings
 
-__all__ = ["serve_in_thread", "wait_healthy"]
+__all__ = ["serve_in_thread", "wait_healthy", "header_timeout_protocol"]
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +37,56 @@ def wait_healthy(url: str, timeout: float = 30.0) -> dict:
     raise TimeoutError(f"service at {url} not healthy after {timeout:.0f} s ({last})")
 
 
+def header_timeout_protocol(timeout_s: float) -> type:
+    """uvicorn's h11 protocol with a time-out on the request head: a connection that has
+    not sent a whole request line and headers within ``timeout_s`` seconds of opening (or
+    of its previous answer) is closed. uvicorn alone closes idle kept-alive connections,
+    but waits without end for a head that trickles in or never ends; the body has its own
+    time-out (``body_timeout_s``, the middleware)."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class HeaderTimeoutProtocol(H11Protocol):
+        def connection_made(self, transport) -> None:  # type: ignore[no-untyped-def]
+            super().connection_made(transport)
+            self._head_timer = None
+            self._arm()
+
+        def _arm(self) -> None:
+            self._disarm()
+            self._head_cycle = self.cycle
+            self._head_timer = self.loop.call_later(timeout_s, self._head_timed_out)
+
+        def _disarm(self) -> None:
+            timer = getattr(self, "_head_timer", None)
+            if timer is not None:
+                timer.cancel()
+            self._head_timer = None
+
+        def _head_timed_out(self) -> None:
+            self._head_timer = None
+            if self.cycle is self._head_cycle and not self.transport.is_closing():
+                log.info("closing %s: no whole request head within %g s", self.client,
+                         timeout_s)
+                self.transport.close()
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            if self._head_timer is not None and self.cycle is not self._head_cycle:
+                self._disarm()  # a request head came whole
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            idle = self.cycle is None or self.cycle.response_complete  # not pipelined
+            if idle and not self.transport.is_closing():
+                self._arm()  # the next request's head gets the same time
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._disarm()
+            super().connection_lost(exc)
+
+    return HeaderTimeoutProtocol
+
+
 @contextmanager
 def serve_in_thread(settings: Settings, timeout: float = 30.0) -> Iterator[str]:
     """Start uvicorn on ``settings.host``:``settings.port`` (0 = a free port) in a thread.
@@ -52,7 +102,7 @@ def serve_in_thread(settings: Settings, timeout: float = 30.0) -> Iterator[str]:
     sock.bind((settings.host, settings.port))
     host, port = sock.getsockname()[:2]
     config = uvicorn.Config(create_app(settings), log_level="warning", access_log=False,
-                            lifespan="on")
+                            lifespan="on", http=header_timeout_protocol(settings.header_timeout_s))
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]},
                               name="dchm-uvicorn", daemon=True)

@@ -14,6 +14,7 @@ detector the runtime builds from a scene (see :mod:`service.runtime`), keyed by 
 
 from __future__ import annotations
 
+import copy
 import re
 import threading
 import time
@@ -34,15 +35,31 @@ __all__ = [
     "InMemorySceneStore",
     "SceneStoreFull",
     "valid_scene_id",
+    "NAME_PATTERN",
+    "MAX_NAME_CHARS",
+    "valid_name",
+    "StreamSpec",
 ]
 
-#: Allowed scene ids: 1 to 64 of letters, digits, ``_`` and ``-``.
-SCENE_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
-_SCENE_ID_RE = re.compile(SCENE_ID_PATTERN)
+#: Longest scene id or camera name, characters.
+MAX_NAME_CHARS = 64
+#: The one pattern of scene ids and camera names: 1 to 64 of letters, digits, ``_``, ``-``
+#: (they become URL path segments, part names, log fields and metric labels).
+NAME_PATTERN = rf"^[A-Za-z0-9_-]{{1,{MAX_NAME_CHARS}}}$"
+SCENE_ID_PATTERN = NAME_PATTERN
+_NAME_RE = re.compile(NAME_PATTERN)
+
+#: A stored stream definition: ``{"sources": {camera: source}, "options": {...}}``.
+StreamSpec = dict[str, Any]
+
+
+def valid_name(name: object) -> bool:
+    """Whether ``name`` is a valid scene id / camera name (:data:`NAME_PATTERN`)."""
+    return isinstance(name, str) and bool(_NAME_RE.fullmatch(name))
 
 
 def valid_scene_id(scene_id: str) -> bool:
-    return bool(_SCENE_ID_RE.fullmatch(scene_id))
+    return valid_name(scene_id)
 
 
 class SceneStoreFull(RuntimeError):
@@ -83,7 +100,9 @@ class SceneState:
 
 @runtime_checkable
 class SceneStore(Protocol):
-    """Where scenes live. Implementations must be safe to call from several threads."""
+    """Where scenes and their stream definitions live. Implementations must be safe to
+    call from several threads, and a write must be durable when it returns (a service
+    answers after it)."""
 
     def get(self, scene_id: str) -> SceneState | None: ...
 
@@ -91,11 +110,23 @@ class SceneStore(Protocol):
         """Store ``state`` (replacing one with the same id); returns it with its revision."""
         ...
 
-    def delete(self, scene_id: str) -> bool: ...
+    def delete(self, scene_id: str) -> bool:
+        """Forget a scene and its stream definition."""
+        ...
 
     def ids(self) -> list[str]: ...
 
     def __len__(self) -> int: ...
+
+    def put_stream(self, scene_id: str, spec: StreamSpec) -> None:
+        """Keep the stream definition of a scene (replacing its previous one)."""
+        ...
+
+    def delete_stream(self, scene_id: str) -> None: ...
+
+    def streams(self) -> dict[str, StreamSpec]:
+        """Scene id -> stream definition, for every scene that has one."""
+        ...
 
 
 class InMemorySceneStore:
@@ -103,6 +134,7 @@ class InMemorySceneStore:
 
     def __init__(self, max_scenes: int = 256) -> None:
         self._scenes: dict[str, SceneState] = {}
+        self._streams: dict[str, StreamSpec] = {}
         self._lock = threading.Lock()
         self._max = int(max_scenes)
         self._revision = 0
@@ -133,11 +165,26 @@ class InMemorySceneStore:
                 created=time.time(),
             )
             self._scenes[state.scene_id] = stored
+            self._streams.pop(state.scene_id, None)  # a new revision stops its stream
             return stored
 
     def delete(self, scene_id: str) -> bool:
         with self._lock:
+            self._streams.pop(scene_id, None)
             return self._scenes.pop(scene_id, None) is not None
+
+    def put_stream(self, scene_id: str, spec: StreamSpec) -> None:
+        with self._lock:
+            if scene_id in self._scenes:
+                self._streams[scene_id] = copy.deepcopy(dict(spec))
+
+    def delete_stream(self, scene_id: str) -> None:
+        with self._lock:
+            self._streams.pop(scene_id, None)
+
+    def streams(self) -> dict[str, StreamSpec]:
+        with self._lock:
+            return copy.deepcopy(self._streams)
 
     def ids(self) -> list[str]:
         with self._lock:

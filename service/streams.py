@@ -36,6 +36,8 @@ is in :meth:`StreamSession.status` (``GET /scenes/{id}/streams``, ``/health``).
 from __future__ import annotations
 
 import logging
+import math
+import os
 import re
 import threading
 import time
@@ -47,6 +49,7 @@ from typing import Any, Literal, Protocol
 
 import cv2
 import numpy as np
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from dchm.calibration import Calibration
@@ -54,7 +57,9 @@ from dchm.geometry import in_image, project
 from dchm.tracking import Tracker, TrackerConfig
 
 from .forms import Parts
+from .mjpeg import MjpegCapture
 from .runtime import Prepared, Runtime, ServiceInputError, run_detector
+from .sources import URL_SCHEMES, SourcePolicy, SourceRefused, is_hls, parse_url
 from .state import SceneState
 from .stream_metrics import STREAM_STATS
 
@@ -71,11 +76,13 @@ __all__ = [
     "StreamManager",
     "resolve_sources",
     "redact",
+    "service_opener",
+    "guarded",
+    "stream_bytes",
 ]
 
 log = logging.getLogger(__name__)
 
-URL_SCHEMES = ("rtsp", "rtsps", "http", "https")
 CameraState = Literal["connecting", "live", "stalled", "reconnecting", "ended", "failed"]
 
 
@@ -84,18 +91,57 @@ class StreamError(ServiceInputError):
 
 
 class StreamSettings(BaseSettings):
-    """Stream settings (environment ``DCHM_STREAM_<FIELD>``).
+    """Stream settings (environment ``DCHM_STREAM_<FIELD>``); every stream limit is here.
 
     files_dir: folder whose video files ``POST /scenes/{id}/streams`` may name (relative
         names only; ``None`` = the API accepts URLs only, since no request may make the
         service open a path it sends). ``dchm run`` reads any file it is given.
+    allow: the camera hosts and networks URL sources may reach, separated by commas or
+        spaces (``10.0.0.0/24, 192.0.2.7, cam1.site.lan``); empty (the default) = no URL
+        source at all (see :mod:`service.sources`). Checked after DNS resolution, on
+        every (re)connect.
+    allow_hls: HLS playlists (``.m3u8``) allowed; FFmpeg then fetches the URLs a playlist
+        lists from whatever host it names, so only for trusted cameras.
+    tls_verify: check the certificate of ``https://`` cameras.
     max_streams: streams running at once; one more is refused with 409.
+    max_part_bytes: largest MJPEG part (one JPEG frame) read from an HTTP camera, bytes.
+    max_stream_mb: memory one stream's frames may hold, MiB: per camera W x H x 3 bytes
+        times (``buffer`` + the 8 kept for the live page + 2 in flight), plus two parts
+        of ``max_part_bytes`` per HTTP camera (estimated before starting; 422 beyond).
+    max_total_stream_mb: the same for every running stream together, MiB (409 beyond).
+    min_reconnect_s: the shortest ``reconnect_s`` a stream may ask for, seconds (a camera
+        URL is not hammered); every time option is finite and at most ``max_time_s``.
+    max_time_s: the longest ``stall_s`` / ``reconnect_s`` / ``tolerance_s`` / ``late_s``,
+        seconds.
+    open_timeout_s: connect and read time-out of a camera source, seconds.
+    max_subscribers_per_scene, max_subscribers: event stream subscribers of one scene /
+        of the service (503 beyond).
     """
 
     model_config = SettingsConfigDict(env_prefix="DCHM_STREAM_", extra="ignore")
 
     files_dir: Path | None = None
-    max_streams: int = 4
+    allow: str = ""
+    allow_hls: bool = False
+    tls_verify: bool = True
+    max_streams: int = Field(4, ge=1, le=256)
+    max_part_bytes: int = Field(8 * 1024 * 1024, ge=1024, le=256 * 1024 * 1024)
+    max_stream_mb: float = Field(256.0, gt=0)
+    max_total_stream_mb: float = Field(1024.0, gt=0)
+    min_reconnect_s: float = Field(0.5, gt=0, le=3600)
+    max_time_s: float = Field(3600.0, gt=0, le=86400)
+    open_timeout_s: float = Field(5.0, gt=0, le=120)
+    max_subscribers_per_scene: int = Field(8, ge=1, le=4096)
+    max_subscribers: int = Field(64, ge=1, le=65536)
+
+    @field_validator("files_dir", mode="before")
+    @classmethod
+    def _empty_is_none(cls, v: object) -> object:
+        return None if v == "" else v
+
+    def policy(self) -> SourcePolicy:
+        """The URL allow list (:class:`service.sources.SourcePolicy`)."""
+        return SourcePolicy.from_text(self.allow, allow_hls=self.allow_hls)
 
 
 @dataclass(frozen=True)
@@ -129,7 +175,8 @@ class StreamOptions:
 
     def __post_init__(self) -> None:
         def num(v: Any) -> bool:
-            return isinstance(v, (int, float)) and not isinstance(v, bool) and v == v
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and \
+                math.isfinite(v)
 
         def count(v: Any, lo: int) -> bool:
             return isinstance(v, int) and not isinstance(v, bool) and v >= lo
@@ -175,8 +222,30 @@ class StreamOptions:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def check_limits(self, settings: StreamSettings, cameras: int) -> None:
+        """The bounds that depend on the service and the scene: ``min_cameras`` at most
+        the scene's cameras, ``reconnect_s`` at least ``min_reconnect_s``, every time at
+        most ``max_time_s``. Raises :class:`StreamError` naming the option and setting."""
+        if self.min_cameras > cameras:
+            raise StreamError(f"stream options: min_cameras {self.min_cameras} is more than "
+                              f"the scene's {cameras} cameras")
+        if self.reconnect_s < settings.min_reconnect_s:
+            raise StreamError(f"stream options: reconnect_s {self.reconnect_s:g} is below the "
+                              f"floor of {settings.min_reconnect_s:g} s (setting "
+                              "DCHM_STREAM_MIN_RECONNECT_S)")
+        for name in ("tolerance_s", "late_s", "stall_s", "reconnect_s"):
+            v = getattr(self, name)
+            if v > settings.max_time_s:
+                raise StreamError(f"stream options: {name} {v:g} is more than "
+                                  f"{settings.max_time_s:g} s (setting DCHM_STREAM_MAX_TIME_S)")
+
 
 # -- sources --------------------------------------------------------------------------------
+#: Longest source (URL or file name), characters.
+MAX_SOURCE_CHARS = 2048
+_FILE_NAME = re.compile(r"^[^\x00-\x1f\x7f]+$")
+
+
 def is_url(source: str) -> bool:
     return bool(re.match(r"^[a-zA-Z][a-zA-Z0-9+.-]*://", source))
 
@@ -187,34 +256,45 @@ def redact(source: str) -> str:
 
 
 def resolve_sources(sources: Mapping[str, str], calibration: Calibration, *,
-                    files_dir: Path | None, allow_any_file: bool = False) -> dict[str, str]:
+                    files_dir: Path | None, allow_any_file: bool = False,
+                    policy: SourcePolicy | None = None) -> dict[str, str]:
     """Check a camera -> source map against the scene and the settings.
 
-    URLs must use one of :data:`URL_SCHEMES`. A file is a name relative to ``files_dir``
-    (no ``..``, must exist) unless ``allow_any_file`` (the command line). Every camera of
-    the calibration needs a source. Raises :class:`StreamError` naming what is wrong.
+    A URL must pass ``policy`` (:meth:`SourcePolicy.check`: allowed host after DNS
+    resolution, no user-info, no control characters; ``None`` = nothing allowed). A file
+    is a name relative to ``files_dir`` (no ``..``, must exist). ``allow_any_file`` is the
+    local operator's command line (``dchm run``): any file, any URL of
+    :data:`~service.sources.URL_SCHEMES`. Every camera of the calibration needs a source.
+    Raises :class:`StreamError` naming what is wrong.
     """
     if not isinstance(sources, Mapping) or not sources:
         raise StreamError("sources: expected an object camera name -> video file or URL")
     names = calibration.names
     missing = [c for c in names if c not in sources]
-    extra = sorted(set(sources) - set(names))
+    extra = sorted(str(k)[:64] for k in set(sources) - set(names))[:16]
     if missing or extra:
         raise StreamError(f"sources: cameras {names} need one source each; missing {missing}"
                           f", unknown {extra}")
     out: dict[str, str] = {}
     for cam in names:
         src = sources[cam]
-        if not isinstance(src, str) or not src.strip():
-            raise StreamError(f"sources[{cam!r}]: expected a file name or URL string")
-        src = src.strip()
+        if not isinstance(src, str) or not src.strip() or len(src) > MAX_SOURCE_CHARS:
+            raise StreamError(f"sources[{cam!r}]: expected a file name or URL string of at "
+                              f"most {MAX_SOURCE_CHARS} characters")
         if is_url(src):
-            scheme = src.split("://", 1)[0].lower()
-            if scheme not in URL_SCHEMES:
-                raise StreamError(f"sources[{cam!r}]: scheme {scheme!r} not allowed; use one "
-                                  f"of {list(URL_SCHEMES)}")
+            try:
+                if allow_any_file:
+                    scheme = src.split("://", 1)[0].lower()
+                    if scheme not in URL_SCHEMES:
+                        raise SourceRefused(f"scheme {scheme!r} not allowed; use one of "
+                                            f"{list(URL_SCHEMES)}")
+                else:
+                    (policy or SourcePolicy()).check(src)
+            except SourceRefused as exc:
+                raise StreamError(f"sources[{cam!r}]: {exc}") from None
             out[cam] = src
             continue
+        src = src.strip()
         if allow_any_file:
             p = Path(src)
         else:
@@ -223,12 +303,13 @@ def resolve_sources(sources: Mapping[str, str], calibration: Calibration, *,
                                   "(set DCHM_STREAM_FILES_DIR to a folder of videos); give an "
                                   "rtsp:// or http:// URL")
             rel = Path(src)
-            if rel.is_absolute() or ".." in rel.parts:
-                raise StreamError(f"sources[{cam!r}]: {src!r} must be a name inside the "
-                                  "stream files folder (no absolute path, no '..')")
+            if rel.is_absolute() or ".." in rel.parts or not _FILE_NAME.match(src):
+                raise StreamError(f"sources[{cam!r}]: {src[:80]!r} must be a name inside the "
+                                  "stream files folder (no absolute path, no '..', printable "
+                                  "characters)")
             p = Path(files_dir) / rel
         if not p.is_file():
-            raise StreamError(f"sources[{cam!r}]: no such video file {src!r}")
+            raise StreamError(f"sources[{cam!r}]: no such video file {src[:80]!r}")
         out[cam] = str(p)
     return out
 
@@ -245,12 +326,92 @@ class Capture(Protocol):
     def release(self) -> None: ...
 
 
+Opener = Callable[[str], Capture]
+
+
 def open_capture(source: str) -> Capture:
-    """``cv2.VideoCapture(source, CAP_FFMPEG)`` with bounded open / read time-outs for URLs."""
+    """``cv2.VideoCapture(source, CAP_FFMPEG)`` with bounded open / read time-outs for URLs
+    (the local operator's ``dchm run``: whatever FFmpeg reads)."""
     if is_url(source):
         params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, 5000, cv2.CAP_PROP_READ_TIMEOUT_MSEC, 5000]
         return cv2.VideoCapture(source, cv2.CAP_FFMPEG, params)
     return cv2.VideoCapture(source, cv2.CAP_FFMPEG)
+
+
+#: FFmpeg protocols a source of each kind may use (OpenCV passes
+#: ``OPENCV_FFMPEG_CAPTURE_OPTIONS`` to ``avformat_open_input``): a file cannot reach the
+#: network, an RTSP camera cannot be turned into an HTTP fetch.
+FFMPEG_PROTOCOLS = {"file": "file", "rtsp": "rtsp,rtp,udp,tcp",
+                    "rtsps": "rtsp,rtsps,rtp,udp,tcp,tls",
+                    "hls": "http,https,tcp,tls,crypto,hls"}
+_FFMPEG_ENV = "OPENCV_FFMPEG_CAPTURE_OPTIONS"
+_ffmpeg_lock = threading.Lock()
+
+
+def ffmpeg_capture(source: str, protocols: str, timeout_s: float = 5.0) -> Capture:
+    """``cv2.VideoCapture`` restricted to ``protocols`` (FFmpeg's ``protocol_whitelist``).
+    The option travels in the process environment, so opens are serialised."""
+    ms = int(timeout_s * 1000)
+    params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms]
+    with _ffmpeg_lock:
+        old = os.environ.get(_FFMPEG_ENV)
+        os.environ[_FFMPEG_ENV] = f"protocol_whitelist;{protocols}"
+        try:
+            return cv2.VideoCapture(source, cv2.CAP_FFMPEG, params)
+        finally:
+            if old is None:
+                os.environ.pop(_FFMPEG_ENV, None)
+            else:
+                os.environ[_FFMPEG_ENV] = old
+
+
+def service_opener(settings: StreamSettings, max_pixels: int | None = None) -> Opener:
+    """How the service opens a source it was asked for: ``http(s)://`` by
+    :class:`service.mjpeg.MjpegCapture` (no redirects, bounded parts, at most
+    ``max_pixels`` per frame), RTSP and (allowed) HLS by FFmpeg restricted to their
+    protocols, files by FFmpeg with the ``file`` protocol only."""
+
+    def open_source(source: str) -> Capture:
+        if not is_url(source):
+            return ffmpeg_capture(source, FFMPEG_PROTOCOLS["file"], settings.open_timeout_s)
+        p = parse_url(source)
+        if is_hls(p.target):
+            return ffmpeg_capture(source, FFMPEG_PROTOCOLS["hls"], settings.open_timeout_s)
+        if p.scheme in ("http", "https"):
+            return MjpegCapture(p, host_header=source.split("://", 1)[1].split("/", 1)[0],
+                                max_part_bytes=settings.max_part_bytes, max_pixels=max_pixels,
+                                timeout_s=settings.open_timeout_s,
+                                tls_verify=settings.tls_verify)
+        return ffmpeg_capture(source, FFMPEG_PROTOCOLS[p.scheme], settings.open_timeout_s)
+
+    return open_source
+
+
+def guarded(policy: SourcePolicy, opener: Opener) -> Opener:
+    """``opener`` behind the policy: every (re)connect of a URL checks it again (DNS
+    included) and opens the address that was checked; a refusal raises
+    :class:`~service.sources.SourceRefused` (the camera keeps ``reconnecting``)."""
+
+    def open_checked(source: str) -> Capture:
+        if not is_url(source):
+            return opener(source)
+        return opener(policy.check(source).url)
+
+    return open_checked
+
+
+def stream_bytes(calibration: Calibration, sources: Mapping[str, str], buffer: int,
+                 max_part_bytes: int) -> int:
+    """What one stream's frames may hold, bytes: per camera W x H x 3 times (``buffer`` +
+    the frame sets kept for the live page + 2 in flight), plus two MJPEG parts per HTTP
+    camera (the part being read and the buffer around it)."""
+    total = 0
+    for cam in calibration.cameras:
+        total += cam.width * cam.height * 3 * (buffer + StreamSession.RECENT_SETS + 2)
+        src = sources.get(cam.name, "")
+        if is_url(src) and src.split("://", 1)[0].lower() in ("http", "https"):
+            total += 2 * max_part_bytes
+    return total
 
 
 # -- one camera ------------------------------------------------------------------------------
@@ -320,10 +481,16 @@ class CameraReader(threading.Thread):
     def run(self) -> None:
         opts = self.options
         while not self._halt.is_set():
-            cap = self.opener(self.source)
-            if not cap.isOpened():
-                cap.release()
-                self._fail("cannot open the source")
+            why = "cannot open the source"
+            try:
+                cap: Capture | None = self.opener(self.source)
+            except Exception as exc:  # refused by the policy (again), or unreachable
+                cap, why = None, f"cannot open the source: {exc}"
+            if cap is None or not cap.isOpened():
+                if cap is not None:
+                    why = _why(cap, why)
+                    cap.release()
+                self._fail(why)
                 if not self.url:
                     self._set_state("failed")
                     return
@@ -363,7 +530,8 @@ class CameraReader(threading.Thread):
             ok, img = cap.read()
             if not ok or img is None:
                 if self.url:
-                    self._fail("the stream broke off (no frame); reconnecting")
+                    self._fail(_why(cap, "the stream broke off (no frame)") +
+                               "; reconnecting")
                 return True
             if img.ndim == 2:
                 img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
@@ -442,6 +610,8 @@ class StreamSession:
     """
 
     LATENCY_WINDOW = 512
+    #: Processed frame sets whose images are kept (the live page's tiles).
+    RECENT_SETS = 8
 
     def __init__(self, runtime: Runtime, scene: SceneState, sources: Mapping[str, str],
                  options: StreamOptions | None = None,
@@ -480,7 +650,8 @@ class StreamSession:
         self.last_images: dict[str, np.ndarray] = {}
         #: (frame set id, camera -> RGB) of the last few sets, so a page can fetch the
         #: frames that belong to the answer it shows.
-        self.recent_images: deque[tuple[int, dict[str, np.ndarray]]] = deque(maxlen=8)
+        self.recent_images: deque[tuple[int, dict[str, np.ndarray]]] = deque(
+            maxlen=self.RECENT_SETS)
         self.started = time.time()
         self._halt = threading.Event()
         self._last_key: float | None = None
@@ -692,11 +863,9 @@ class StreamSession:
         sid = self.scene.scene_id
         try:
             while not self._halt.is_set():
-                now_scene = self.runtime.store.get(sid)
-                if now_scene is None or now_scene.revision != self.scene.revision:
-                    self.state = "stopped"
-                    self.error = ("the scene was deleted" if now_scene is None else
-                                  "the scene was registered again; start a new stream")
+                gone = self._scene_gone()
+                if gone is not None:
+                    self.state, self.error = "stopped", gone
                     break
                 with self.cond:
                     fs = self._group(time.monotonic())
@@ -708,7 +877,13 @@ class StreamSession:
                         continue
                 try:
                     dets, timings = self._detect(fs)
-                except ServiceInputError as exc:
+                except Exception as exc:
+                    gone = self._scene_gone()
+                    if gone is not None:  # deleted or replaced while this set ran
+                        self.state, self.error = "stopped", gone
+                        break
+                    if not isinstance(exc, ServiceInputError):
+                        raise
                     log.warning("stream %s: frame set refused: %s", sid, exc)
                     self.error = str(exc)
                     continue
@@ -742,6 +917,16 @@ class StreamSession:
                 except Exception:
                     log.exception("stream %s: listener failed", sid)
 
+    def _scene_gone(self) -> str | None:
+        """Why this stream's scene no longer serves it (deleted, registered again), or
+        ``None`` while it does."""
+        now_scene = self.runtime.store.get(self.scene.scene_id)
+        if now_scene is None:
+            return "the scene was deleted"
+        if now_scene.revision != self.scene.revision:
+            return "the scene was registered again; start a new stream"
+        return None
+
     # -- status ---------------------------------------------------------------------------
     def latency_summary(self) -> dict[str, float | None]:
         lat = np.array(self.latencies_ms, np.float64)
@@ -760,6 +945,12 @@ class StreamSession:
                 "frame_sets": self.frame_sets, "skipped": self.skipped,
                 "latency_ms": self.latency_summary(), "cameras": cams,
                 "cameras_down": down, "error": self.error}
+
+
+def _why(cap: Capture, default: str) -> str:
+    """A capture's own reason for failing (:class:`~service.mjpeg.MjpegCapture` keeps one)."""
+    err = getattr(cap, "error", None)
+    return f"{default}: {err}" if isinstance(err, str) and err else default
 
 
 def _plain(d: Any) -> tuple[float, float, float, list[str]]:
@@ -802,48 +993,101 @@ class StreamManager:
     def __init__(self, runtime: Runtime, settings: StreamSettings | None = None) -> None:
         self.runtime = runtime
         self.settings = settings or StreamSettings()
+        #: The URL allow list every API source (and every reconnect) is checked against.
+        self.policy = self.settings.policy()
         self.sessions: dict[str, StreamSession] = {}
         self.listeners: list[Listener] = []  # every session's answers (the event bus)
         #: How sources are opened when ``start`` is not told (tests put a fake here).
         self.opener: Callable[[str], Capture] | None = None
         self._lock = threading.Lock()
+        self._bytes: dict[str, int] = {}  # scene -> what its running stream may hold
 
     def start(self, scene_id: str, sources: Mapping[str, str],
               options: Mapping[str, Any] | StreamOptions | None = None, *,
               opener: Callable[[str], Capture] | None = None,
               allow_any_file: bool = False) -> StreamSession:
         """Start a stream for a registered scene; raises ``LookupError`` (unknown scene),
-        :class:`StreamError` (bad sources / options; ``conflict`` set for 409)."""
+        :class:`StreamError` (bad sources / options, 422) and :class:`StreamConflict`
+        (409: already streaming, too many streams, the stream memory budget full).
+
+        ``allow_any_file``: the local operator's command line (``dchm run``): any file or
+        URL, opened by FFmpeg as given. Otherwise (the API) URLs pass :attr:`policy` on
+        every (re)connect and the definition is written to the scene store before this
+        returns, so a restarted service starts the stream again."""
         scene = self.runtime.store.get(scene_id)
         if scene is None:
             raise LookupError(f"unknown scene {scene_id!r}; register it with PUT "
                               f"/scenes/{scene_id}")
         opts = options if isinstance(options, StreamOptions) else \
             StreamOptions.from_dict(options)
+        opts.check_limits(self.settings, len(scene.calibration.cameras))
         srcs = resolve_sources(sources, scene.calibration, files_dir=self.settings.files_dir,
-                               allow_any_file=allow_any_file)
+                               allow_any_file=allow_any_file, policy=self.policy)
+        base = opener or self.opener
+        if allow_any_file:
+            chosen = base or open_capture
+        else:
+            chosen = guarded(self.policy, base or service_opener(
+                self.settings, self.runtime.settings.max_image_pixels))
+        need = stream_bytes(scene.calibration, srcs, opts.buffer, self.settings.max_part_bytes)
+        mib = 1024 * 1024
+        if need > self.settings.max_stream_mb * mib:
+            raise StreamError(f"this stream's frames would hold about {need / mib:.0f} MiB "
+                              f"(buffer {opts.buffer} x the cameras' frame sizes), more than "
+                              f"{self.settings.max_stream_mb:g} MiB (setting "
+                              "DCHM_STREAM_MAX_STREAM_MB); ask for a smaller buffer")
         with self._lock:
             old = self.sessions.get(scene_id)
             if old is not None and old.running:
                 raise StreamConflict(f"scene {scene_id!r} already has a running stream; "
                                      f"DELETE /scenes/{scene_id}/streams first")
-            running = sum(s.running for s in self.sessions.values())
-            if running >= self.settings.max_streams:
-                raise StreamConflict(f"{running} streams running (DCHM_STREAM_MAX_STREAMS = "
-                                     f"{self.settings.max_streams}); stop one first")
-            session = StreamSession(self.runtime, scene, srcs, opts,
-                                    opener=opener or self.opener or open_capture)
+            running = [sid for sid, s in self.sessions.items() if s.running]
+            if len(running) >= self.settings.max_streams:
+                raise StreamConflict(f"{len(running)} streams running (DCHM_STREAM_MAX_STREAMS"
+                                     f" = {self.settings.max_streams}); stop one first")
+            held = sum(self._bytes.get(sid, 0) for sid in running)
+            if held + need > self.settings.max_total_stream_mb * mib:
+                raise StreamConflict(f"stream memory budget full: {held / mib:.0f} MiB held + "
+                                     f"{need / mib:.0f} MiB > "
+                                     f"{self.settings.max_total_stream_mb:g} MiB (setting "
+                                     "DCHM_STREAM_MAX_TOTAL_STREAM_MB); stop a stream first")
+            session = StreamSession(self.runtime, scene, srcs, opts, opener=chosen)
             session.listeners.append(self._fan_out)
             self.sessions[scene_id] = session
+            self._bytes[scene_id] = need
+        if not allow_any_file:
+            self.runtime.store.put_stream(scene_id, {"sources": dict(sources),
+                                                     "options": opts.to_dict()})
         return session.start()
 
+    def restore(self) -> list[str]:
+        """Start again every stream definition the scene store holds (a restart); a
+        definition that cannot start now is logged and kept. Returns the scenes started."""
+        started = []
+        for scene_id, spec in sorted(self.runtime.store.streams().items()):
+            try:
+                self.start(scene_id, spec.get("sources") or {}, spec.get("options"))
+            except (LookupError, StreamError) as exc:
+                log.warning("stream of scene %s not restarted: %s", scene_id, exc)
+                continue
+            started.append(scene_id)
+        return started
+
     def _fan_out(self, event: dict[str, Any]) -> None:
+        if event.get("type") == "end" and event.get("state") == "finished":
+            # Nothing left to read (files ended, max_frame_sets): not started again.
+            self.runtime.store.delete_stream(str(event.get("scene")))
         for fn in list(self.listeners):
             fn(event)
 
-    def stop(self, scene_id: str) -> StreamSession | None:
+    def stop(self, scene_id: str, *, forget: bool = True) -> StreamSession | None:
+        """Stop a scene's stream; ``forget`` also removes its stored definition (a
+        ``DELETE``; the service's shutdown keeps it, so a restart resumes it)."""
         with self._lock:
             session = self.sessions.pop(scene_id, None)
+            self._bytes.pop(scene_id, None)
+        if forget:
+            self.runtime.store.delete_stream(scene_id)
         if session is not None:
             session.stop()
         return session
@@ -853,8 +1097,9 @@ class StreamManager:
             return self.sessions.get(scene_id)
 
     def stop_all(self) -> None:
+        """Stop every stream, keeping the stored definitions (the service's shutdown)."""
         for sid in list(self.sessions):
-            self.stop(sid)
+            self.stop(sid, forget=False)
 
     def summary(self) -> dict[str, Any]:
         """For ``/health``: each stream's state and its cameras that are not live."""

@@ -24,6 +24,7 @@ import numpy as np
 from dchm.calibration import Calibration
 
 from .errors import ServiceInputError
+from .state import MAX_NAME_CHARS, valid_name
 
 __all__ = [
     "MAX_INT_DIGITS",
@@ -149,6 +150,12 @@ def check_calibration_dict(d: Any, *, max_cameras: int, max_image_pixels: int) -
         if not isinstance(cam, dict):
             raise ServiceInputError(f"bad calibration: camera #{i}: expected an object, got "
                                     f"{type(cam).__name__}")
+        name = cam.get("name")
+        if name is not None and not valid_name(name):
+            raise ServiceInputError(f"bad calibration: camera #{i}: name "
+                                    f"{str(name)[:40]!r}{'...' if len(str(name)) > 40 else ''}"
+                                    f" must be 1 to {MAX_NAME_CHARS} of A-Z a-z 0-9 _ - (camera "
+                                    "names become part names, URL segments and labels)")
         where = f"bad calibration: camera {str(cam.get('name', f'#{i}'))[:64]!r}"
         for key, count in (("K", 9), ("R", 9), ("t", 3), ("dist", 5)):
             if key in cam and cam[key] is not None:

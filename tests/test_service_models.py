@@ -83,7 +83,7 @@ def test_scenes_name_their_model_loaded_once_and_shared(tmp_path: Path, scene: D
         h = c.get("/health").json()
         assert h["model"]["name"] == "a-default"  # the folder's first model by name
         assert h["models"] == {"folder": str(folder), "available": ["a-default", "site"],
-                               "loaded": ["a-default"]}
+                               "others": {}, "loaded": ["a-default"]}
         r1 = register(c, scene, "one", depth_model="site")
         assert r1.status_code == 201, r1.text
         assert r1.json()["depth"] == "onnx" and r1.json()["depth_model"] == "site"

@@ -26,9 +26,16 @@ from dchm.simulation import SceneConfig, generate_scene, write_scene, write_vide
 from dchm.simulation.config import SimulationError
 from service.core.config import Settings
 from service.runtime import Runtime
+from service.sources import SourcePolicy
 from service.state import SceneState
 from service.stream_metrics import STREAM_STATS
-from service.streams import StreamError, StreamManager, StreamOptions, resolve_sources
+from service.streams import (
+    StreamError,
+    StreamManager,
+    StreamOptions,
+    StreamSettings,
+    resolve_sources,
+)
 
 W, H = 64, 48
 
@@ -112,14 +119,17 @@ def test_resolve_sources_rules(tmp_path: Path) -> None:
     cal = generate_scene(SceneConfig(cameras=2, people=0, frames=1, width=W,
                                      height=H)).calibration
     (tmp_path / "a.mkv").write_bytes(b"x")
-    ok = resolve_sources({"C1": "a.mkv", "C2": "rtsp://u:secret@10.0.0.1/s"}, cal,
-                         files_dir=tmp_path)
+    policy = SourcePolicy(["10.0.0.0/24"])
+    ok = resolve_sources({"C1": "a.mkv", "C2": "rtsp://10.0.0.1/s"}, cal,
+                         files_dir=tmp_path, policy=policy)
     assert ok["C1"] == str(tmp_path / "a.mkv")
     for bad, msg in [({"C1": "a.mkv"}, "missing"), ({"C1": "a.mkv", "C2": "../a.mkv"}, "'..'"),
                      ({"C1": "a.mkv", "C2": "file:///etc/passwd"}, "scheme 'file'"),
+                     ({"C1": "a.mkv", "C2": "rtsp://u:secret@10.0.0.1/s"}, "user-info"),
+                     ({"C1": "a.mkv", "C2": "rtsp://10.0.1.1/s"}, "not in DCHM_STREAM_ALLOW"),
                      ({"C1": "a.mkv", "C2": "b.mkv"}, "no such video file")]:
         with pytest.raises(StreamError, match=msg):
-            resolve_sources(bad, cal, files_dir=tmp_path)
+            resolve_sources(bad, cal, files_dir=tmp_path, policy=policy)
     with pytest.raises(StreamError, match="file sources are disabled"):
         resolve_sources({"C1": "a.mkv", "C2": "a.mkv"}, cal, files_dir=None)
     with pytest.raises(StreamError, match="policy 'all' needs index sync"):
@@ -149,7 +159,7 @@ def fake_factory(calibration, **kw):
 
 
 class FakeCameras:
-    """Sources ``http://fake/<cam>`` at 25 fps; a camera can stall (reads block) or drop
+    """Sources ``http://192.0.2.1/<cam>`` at 25 fps; a camera can stall (reads block) or drop
     out (reads fail and reopening fails) until restored."""
 
     def __init__(self) -> None:
@@ -208,7 +218,10 @@ def live():
     rt = Runtime(Settings(no_model=True), detector_factory=fake_factory)
     rt.register(_scene(cal))
     cams = FakeCameras()
-    manager = StreamManager(rt)
+    # The fake cameras' documentation addresses and the loopback FFmpeg servers allowed;
+    # the reconnect floor lowered so the tests reconnect quickly.
+    manager = StreamManager(rt, StreamSettings(allow=f"{FAKE_NET}, 127.0.0.1",
+                                               min_reconnect_s=0.01))
     events: list[dict] = []
     manager.listeners.append(events.append)
     yield SimpleNamespace(rt=rt, cams=cams, manager=manager, events=events, cal=cal)
@@ -216,8 +229,12 @@ def live():
     manager.stop_all()
 
 
+#: The fake cameras' network (TEST-NET-1, never routed): an IP, so nothing is resolved.
+FAKE_NET = "192.0.2.0/24"
+
+
 def _sources(cal: Calibration) -> dict[str, str]:
-    return {c: f"http://fake/{c}" for c in cal.names}
+    return {c: f"http://192.0.2.1/{c}" for c in cal.names}
 
 
 def test_stalled_camera_is_reported_and_picked_up_again(live) -> None:
@@ -301,7 +318,7 @@ def test_stream_api_events_health_and_detect_echo(live) -> None:
     from service.main import create_app
 
     rt = Runtime(Settings(no_model=True), detector_factory=fake_factory)
-    app = create_app(runtime=rt)
+    app = create_app(runtime=rt, stream_settings=StreamSettings(allow=FAKE_NET))
     with TestClient(app) as c:
         app.state.streams.opener = live.cams.opener
         cal = live.cal
@@ -316,7 +333,7 @@ def test_stream_api_events_health_and_detect_echo(live) -> None:
         r = c.post("/scenes/s1/streams", json={"sources": srcs,
                                                "options": {"stall_s": 0.5}})
         assert r.status_code == 201, r.text
-        assert r.json()["cameras"]["C1"]["source"] == "http://fake/C1"
+        assert r.json()["cameras"]["C1"]["source"] == "http://192.0.2.1/C1"
         assert c.post("/scenes/s1/streams", json={"sources": srcs}).status_code == 409
         # Server-Sent Events: two frame sets, then the server closes (limit).
         msgs = []

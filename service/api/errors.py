@@ -17,6 +17,7 @@ _DESCRIPTIONS = {
     413: "request body too large",
     415: "not a multipart (or JSON) body",
     422: "a field or part the service cannot serve; detail names it",
+    429: "this client already has its most request bodies being read; see Retry-After",
     503: "busy: every slot taken; see Retry-After",
 }
 
@@ -27,7 +28,7 @@ def error_responses(*codes: int, what: dict[int, str] | None = None
     for code in codes:
         entry: dict[str, Any] = {"model": ErrorResponse,
                                  "description": (what or {}).get(code, _DESCRIPTIONS[code])}
-        if code == 503:
+        if code in (429, 503):
             entry["headers"] = {"Retry-After": {"schema": {"type": "integer"},
                                                 "description": "seconds to wait"}}
         if code == 401:

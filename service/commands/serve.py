@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from service.choices import DEPTHS, SEGMENTERS
+
+#: The state folder of ``dchm serve`` when neither ``--state-dir`` nor ``DCHM_STATE_DIR``
+#: names one (relative to the working directory).
+DEFAULT_STATE_DIR = "dchm-state"
 
 HELP = "run the detection service (FastAPI + uvicorn): GET /health, PUT /scenes/{id}, POST /detect"
 
@@ -30,6 +35,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="default depth provider of scenes that choose none")
     p.add_argument("--segmenter", choices=SEGMENTERS, default=None,
                    help="default segmenter of scenes that choose none")
+    p.add_argument("--state-dir", default=None,
+                   help="folder of the scene registry (SQLite; scenes and streams come back "
+                        f"after a restart); default {DEFAULT_STATE_DIR} (DCHM_STATE_DIR); "
+                        "':memory:' keeps it in memory only")
 
 
 def settings_from_args(args: argparse.Namespace):  # -> Settings (import kept lazy)
@@ -45,6 +54,11 @@ def settings_from_args(args: argparse.Namespace):  # -> Settings (import kept la
             over[key] = v
     if getattr(args, "no_model", False):
         over["no_model"] = True
+    state_dir = getattr(args, "state_dir", None)
+    if state_dir is not None:
+        over["state_dir"] = state_dir
+    elif not os.environ.get("DCHM_STATE_DIR"):
+        over["state_dir"] = DEFAULT_STATE_DIR
     if getattr(args, "max_request_mb", None) is not None:
         over["max_request_bytes"] = int(args.max_request_mb * 1024 * 1024)
     return Settings(**over)
@@ -70,7 +84,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"dchm serve: http://{settings.host}:{settings.port} (docs at /docs); depth model "
           f"{m.name + ' (' + m.path + ')' if m else 'none (cardboard)'}; model folder "
           f"{runtime.models.folder}: {runtime.models.available()}"
-          f"{'; bearer token required' if settings.auth_token else ''}", flush=True)
+          f"{'; bearer token required' if settings.auth_token else ''}; scene registry "
+          f"{settings.state_dir or ':memory:'} ({len(runtime.store)} scenes)", flush=True)
+    from service.server import header_timeout_protocol
+
     uvicorn.run(app, host=settings.host, port=settings.port,
-                log_level=settings.log_level, access_log=False)
+                log_level=settings.log_level, access_log=False,
+                http=header_timeout_protocol(settings.header_timeout_s))
     return 0

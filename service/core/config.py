@@ -12,7 +12,13 @@ Every limit the service enforces is a field here, with its default and unit:
   ``max_cameras``, ``max_mask_labels``, ``max_bg_history``, ``max_scene_mb`` (memory a
   scene may keep) and ``max_total_scene_mb`` (all scenes and ad-hoc detectors together);
 * ``model_dir``: the only folder models are loaded from, by name (no request names a path);
-* ``auth_token``: when set, every route but ``/health`` needs ``Authorization: Bearer <token>``.
+* ``auth_token``: when set, every route but ``/health`` needs ``Authorization: Bearer <token>``
+  (the scheme in any case);
+* ``max_reading_per_client`` (429), ``header_timeout_s`` (connection closed);
+* ``state_dir``: where the scene registry is kept (SQLite), or memory only.
+
+Stream limits (camera URL allow list, frame memory, time options, event subscribers) are
+:class:`service.streams.StreamSettings` (``DCHM_STREAM_*``).
 """
 
 from __future__ import annotations
@@ -20,7 +26,6 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -84,8 +89,11 @@ class Settings(BaseSettings):
     reduced_decode: bool = True
     #: Seconds a client is told to wait before retrying after a 503.
     retry_after_s: int = Field(1, ge=0)
-    #: Where per-scene state lives. Only ``memory`` exists today (one replica).
-    scene_store: Literal["memory"] = "memory"
+    #: Where the scene registry (scenes and stream definitions) is kept: a folder holding
+    #: an SQLite database (``scenes.sqlite3``), written before each answer and read back on
+    #: start; ``None`` or ``:memory:`` = memory only (lost on restart). ``dchm serve``
+    #: defaults to ``./dchm-state``; ``create_app(Settings())`` (tests) to memory.
+    state_dir: str | None = None
     #: Most scenes kept; registering one more is refused with 409.
     max_scenes: int = Field(256, ge=1)
     log_level: str = "info"
@@ -119,8 +127,14 @@ class Settings(BaseSettings):
     auth_token: SecretStr | None = None
     #: One log line per request (method, path, status, bytes, ms; never the body).
     access_log: bool = True
+    #: Request bodies one client (IP address) may have being read at once; more -> 429.
+    #: Keeps one slow client from taking every ``max_reading`` place.
+    max_reading_per_client: int = Field(8, ge=1, le=4096)
+    #: Seconds a connection may take to send its request line and headers (a new one, or
+    #: the next request on a kept-alive one) before it is closed.
+    header_timeout_s: float = Field(10.0, gt=0, le=3600)
 
-    @field_validator("model_path", "model_dir", "auth_token", mode="before")
+    @field_validator("model_path", "model_dir", "auth_token", "state_dir", mode="before")
     @classmethod
     def _empty_is_none(cls, v: object) -> object:
         return None if v == "" else v

@@ -67,7 +67,7 @@ _DETECT_BODY: dict[str, Any] = {
 @router.post(
     "/detect", response_model=DetectResponse, summary="Detect people in one frame set",
     openapi_extra=_DETECT_BODY,
-    responses=error_responses(400, 401, 404, 408, 413, 415, 422, 503, what={
+    responses=error_responses(400, 401, 404, 408, 413, 415, 422, 429, 503, what={
         404: "unknown scene",
         422: "missing / extra cameras, undecodable or corrupt image, size not matching the "
              "calibration, bad calibration JSON, unknown model name"}),

@@ -9,6 +9,7 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
 import dchm
+from dchm.models import card_task
 
 from ...metrics import CONTENT_TYPE_LATEST
 from ...schemas import HealthResponse, ModelFolder, ModelSummary, QueueStatus, ReadyResponse
@@ -29,7 +30,10 @@ def health(runtime: RuntimeDep, request: Request) -> HealthResponse:
         version=dchm.__version__,
         model=ModelSummary(path=m.path, name=m.name, card=m.summary()) if m else None,
         models=ModelFolder(folder=str(runtime.models.folder),
-                           available=runtime.models.available(),
+                           available=runtime.models.available("depth"),
+                           others={n: card_task(runtime.models.folder / f"{n}.json") or "?"
+                                   for n in runtime.models.available()
+                                   if n not in runtime.models.available("depth")},
                            loaded=sorted(runtime.models.loaded())),
         memory_mb=round(runtime.memory_bytes() / 2**20, 3),
         model_note=None if m else note,

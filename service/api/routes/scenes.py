@@ -193,12 +193,16 @@ def _register(scene_id: str, runtime: Runtime, *, parts: Parts | None = None,
 
 @router.put("/{scene_id}", response_model=SceneSummary, responses={
     201: {"model": SceneSummary, "description": "scene created"},
-    **error_responses(400, 401, 408, 409, 413, 415, 422, 503)},
+    **error_responses(400, 401, 408, 409, 413, 415, 422, 429, 503)},
     summary="Register (or replace) a scene", openapi_extra=_PUT_BODY)
 async def put_scene(scene_id: SceneId, request: Request, response: Response,
                     runtime: RuntimeDep) -> SceneSummary:
     if request.headers.get("content-type", "").startswith("application/json"):
         raw = await request.body()
+        limit = runtime.settings.max_field_bytes
+        if len(raw) > limit:  # as bounded as a multipart field
+            raise HTTPException(413, f"JSON body of {len(raw)} bytes is larger than the limit "
+                                     f"of {limit} bytes (setting max_field_bytes)")
         (stored, existed), _ = await runtime.admission.run(
             lambda: _register(scene_id, runtime, raw=raw))
     else:

@@ -26,10 +26,11 @@ from fastapi import Path as PathParam
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
 
-from ...events import EventBus, format_sse
+from ...events import EventBus, TooManySubscribers, format_sse
 from ...schemas import ErrorResponse
 from ...state import SCENE_ID_PATTERN
 from ...streams import StreamConflict, StreamError, StreamManager
+from ..errors import error_responses
 
 router = APIRouter(prefix="/scenes", tags=["streams"])
 
@@ -63,10 +64,15 @@ class StreamStatus(BaseModel):
 SceneId = Annotated[str, PathParam(pattern=SCENE_ID_PATTERN,
                                    description="1 to 64 of A-Z a-z 0-9 _ -")]
 _ERRORS: dict[int | str, dict[str, Any]] = {
+    **error_responses(401),
     404: {"model": ErrorResponse, "description": "unknown scene / no stream"},
-    409: {"model": ErrorResponse, "description": "already streaming, or too many streams"},
-    422: {"model": ErrorResponse, "description": "bad sources or options"},
+    409: {"model": ErrorResponse, "description": "already streaming, too many streams, or "
+          "the stream memory budget full"},
+    422: {"model": ErrorResponse, "description": "bad sources or options (a URL not allowed, "
+          "an option out of range)"},
 }
+#: What a body can add (the request edge: parse, size, time-out, bodies being read).
+_BODY_ERRORS = {**_ERRORS, **error_responses(400, 408, 413, 429, 503)}
 
 
 def _manager(request: Request) -> StreamManager:
@@ -83,7 +89,7 @@ def _bus(request: Request) -> EventBus:
     return b
 
 
-@router.post("/{scene_id}/streams", status_code=201, responses=_ERRORS,
+@router.post("/{scene_id}/streams", status_code=201, responses=_BODY_ERRORS,
              response_model=StreamStatus,
              summary="Start reading a scene's cameras (video files or RTSP/HTTP URLs)")
 def start_stream(
@@ -156,18 +162,30 @@ def stream_frame(
 
 
 @router.get("/{scene_id}/events", summary="Server-Sent Events: one message per frame set",
-            response_class=StreamingResponse)
+            response_class=StreamingResponse, responses=error_responses(
+                401, 404, 503, what={503: "too many event subscribers (of the scene, or in "
+                                          "all); see Retry-After"}))
 async def events(
     scene_id: SceneId, request: Request,
     limit: Annotated[int | None, Query(ge=1, description="close after N frame sets")] = None,
     timeout: Annotated[float | None, Query(gt=0, description="close after S seconds")] = None,
 ) -> StreamingResponse:
     bus = _bus(request)
+    runtime = getattr(request.app.state, "runtime", None)
+    if runtime is None or runtime.store.get(scene_id) is None:
+        raise HTTPException(404, f"unknown scene {scene_id!r}; register it with PUT "
+                                 f"/scenes/{scene_id}")
+    try:
+        sub = bus.reserve(scene_id)  # counted now: the cap holds for requests at once
+    except TooManySubscribers as exc:
+        raise HTTPException(503, f"busy: {exc}; retry later",
+                            headers={"Retry-After": "5"}) from None
 
     async def gen():
         deadline = None if timeout is None else time.monotonic() + timeout
         sent = 0
-        async with bus.subscribe(scene_id) as q:
+        q = sub.queue
+        try:
             yield "retry: 1000\n\n"
             last = bus.last.get(scene_id)
             if last is not None:  # the newest answer at once, so a page has something
@@ -187,6 +205,8 @@ async def events(
                 yield format_sse(ev)
                 if ev.get("type") == "frameset":
                     sent += 1
+        finally:
+            sub.close()
 
     return StreamingResponse(gen(), media_type="text/event-stream",
                              headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})

@@ -1,0 +1,213 @@
+"""The scene registry on disk: :class:`SqliteSceneStore`, a :class:`~service.state.SceneStore`
+in an embedded SQLite database (the standard library's ``sqlite3``).
+
+What a restart must bring back is kept, nothing learned: each scene's calibration (JSON),
+its registered background frames (lossless PNG per camera), segmenter / depth / method,
+DetectorConfig overrides, model names, revision and creation time; and each scene's
+stream definition (sources as the request gave them, options). An online background
+model a detector learns is not stored: it is learned again from the frames that come.
+
+Every write is one transaction committed before the method returns (WAL journal,
+``synchronous=FULL``), so a scene a client was answered for is there after a ``kill -9``
+of the service. One connection, serialised by a lock (the store is called from worker
+threads). ``open_store(settings)`` picks this store or the in-memory one.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from dchm.calibration import Calibration
+
+from .state import InMemorySceneStore, SceneState, SceneStore, SceneStoreFull, StreamSpec
+
+__all__ = ["SqliteSceneStore", "open_store", "MEMORY", "DB_NAME"]
+
+#: ``state_dir`` value that keeps the registry in memory only.
+MEMORY = ":memory:"
+#: The database file inside the state folder.
+DB_NAME = "scenes.sqlite3"
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS scenes (
+    scene_id TEXT PRIMARY KEY,
+    revision INTEGER NOT NULL,
+    created REAL NOT NULL,
+    calibration TEXT NOT NULL,
+    segmenter TEXT NOT NULL,
+    depth TEXT NOT NULL,
+    method TEXT NOT NULL,
+    config TEXT NOT NULL,
+    depth_model TEXT,
+    segmentation_model TEXT
+);
+CREATE TABLE IF NOT EXISTS backgrounds (
+    scene_id TEXT NOT NULL REFERENCES scenes(scene_id) ON DELETE CASCADE,
+    camera TEXT NOT NULL,
+    png BLOB NOT NULL,
+    PRIMARY KEY (scene_id, camera)
+);
+CREATE TABLE IF NOT EXISTS streams (
+    scene_id TEXT PRIMARY KEY REFERENCES scenes(scene_id) ON DELETE CASCADE,
+    spec TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value INTEGER NOT NULL);
+"""
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("cannot encode a background frame")
+    return buf.tobytes()
+
+
+def _rgb(png: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("a stored background frame cannot be decoded")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+class SqliteSceneStore:
+    """A :class:`SceneStore` in ``<folder>/scenes.sqlite3``, bounded to ``max_scenes``.
+
+    Reads go to an in-memory copy loaded at start (the database is written through, and
+    read only when the service starts), so a detection never waits for the disk.
+    """
+
+    def __init__(self, folder: str | Path, max_scenes: int = 256) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.path = self.folder / DB_NAME
+        self._max = int(max_scenes)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(str(self.path), check_same_thread=False,
+                                   isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(_SCHEMA)
+        self._scenes: dict[str, SceneState] = {}
+        self._streams: dict[str, StreamSpec] = {}
+        self._load()
+
+    # -- start -------------------------------------------------------------------------
+    def _load(self) -> None:
+        bgs: dict[str, dict[str, np.ndarray]] = {}
+        for sid, cam, png in self._db.execute("SELECT scene_id, camera, png FROM backgrounds"):
+            bgs.setdefault(sid, {})[cam] = _rgb(png)
+        rows = self._db.execute(
+            "SELECT scene_id, revision, created, calibration, segmenter, depth, method, "
+            "config, depth_model, segmentation_model FROM scenes ORDER BY scene_id")
+        for sid, rev, created, cal, seg, depth, meth, cfg, dm, sm in rows:
+            self._scenes[sid] = SceneState(
+                scene_id=sid, calibration=Calibration.from_dict(json.loads(cal)),
+                backgrounds=bgs.get(sid), segmenter=seg, depth=depth, method=meth,
+                config=json.loads(cfg), depth_model=dm, segmentation_model=sm,
+                revision=int(rev), created=float(created))
+        for sid, spec in self._db.execute("SELECT scene_id, spec FROM streams"):
+            self._streams[sid] = json.loads(spec)
+        row = self._db.execute("SELECT value FROM meta WHERE key = 'revision'").fetchone()
+        stored_max = max((s.revision for s in self._scenes.values()), default=0)
+        self._revision = max(int(row[0]) if row else 0, stored_max)
+
+    def _write(self, statements: list[tuple[str, tuple[Any, ...]]]) -> None:
+        """Run ``statements`` as one transaction, committed (durably) before returning."""
+        cur = self._db.cursor()
+        cur.execute("BEGIN IMMEDIATE")
+        try:
+            for sql, args in statements:
+                cur.execute(sql, args)
+        except BaseException:
+            cur.execute("ROLLBACK")
+            raise
+        cur.execute("COMMIT")
+
+    # -- the SceneStore protocol ----------------------------------------------------------
+    def get(self, scene_id: str) -> SceneState | None:
+        with self._lock:
+            return self._scenes.get(scene_id)
+
+    def put(self, state: SceneState) -> SceneState:
+        with self._lock:
+            if state.scene_id not in self._scenes and len(self._scenes) >= self._max:
+                raise SceneStoreFull(f"scene store full ({self._max} scenes); delete one "
+                                     f"before adding {state.scene_id!r}")
+            revision = self._revision + 1
+            stored = SceneState(
+                scene_id=state.scene_id, calibration=state.calibration,
+                backgrounds=state.backgrounds, segmenter=state.segmenter, depth=state.depth,
+                method=state.method, config=dict(state.config), depth_model=state.depth_model,
+                segmentation_model=state.segmentation_model, revision=revision,
+                created=time.time())
+            sid = stored.scene_id
+            writes: list[tuple[str, tuple[Any, ...]]] = [
+                ("DELETE FROM scenes WHERE scene_id = ?", (sid,)),
+                ("INSERT INTO scenes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                 (sid, revision, stored.created, json.dumps(stored.calibration.to_dict()),
+                  stored.segmenter, stored.depth, stored.method, json.dumps(stored.config),
+                  stored.depth_model, stored.segmentation_model)),
+                ("INSERT OR REPLACE INTO meta VALUES ('revision', ?)", (revision,)),
+            ]
+            writes += [("INSERT INTO backgrounds VALUES (?, ?, ?)", (sid, cam, _png(img)))
+                       for cam, img in (stored.backgrounds or {}).items()]
+            self._write(writes)  # the old row's backgrounds and stream go with it (cascade)
+            self._revision = revision
+            self._scenes[sid] = stored
+            self._streams.pop(sid, None)
+            return stored
+
+    def delete(self, scene_id: str) -> bool:
+        with self._lock:
+            if scene_id not in self._scenes:
+                return False
+            self._write([("DELETE FROM scenes WHERE scene_id = ?", (scene_id,))])
+            self._scenes.pop(scene_id, None)
+            self._streams.pop(scene_id, None)
+            return True
+
+    def ids(self) -> list[str]:
+        with self._lock:
+            return sorted(self._scenes)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._scenes)
+
+    def put_stream(self, scene_id: str, spec: StreamSpec) -> None:
+        text = json.dumps(spec)
+        with self._lock:
+            if scene_id not in self._scenes:
+                return
+            self._write([("INSERT OR REPLACE INTO streams VALUES (?, ?)", (scene_id, text))])
+            self._streams[scene_id] = json.loads(text)
+
+    def delete_stream(self, scene_id: str) -> None:
+        with self._lock:
+            if self._streams.pop(scene_id, None) is not None:
+                self._write([("DELETE FROM streams WHERE scene_id = ?", (scene_id,))])
+
+    def streams(self) -> dict[str, StreamSpec]:
+        with self._lock:
+            return json.loads(json.dumps(self._streams))
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+
+def open_store(state_dir: str | Path | None, max_scenes: int) -> SceneStore:
+    """The scene store a setting names: ``None`` or ``":memory:"`` -> in memory only; a
+    folder -> :class:`SqliteSceneStore` there (created if missing)."""
+    if state_dir is None or str(state_dir) in ("", MEMORY):
+        return InMemorySceneStore(max_scenes)
+    return SqliteSceneStore(state_dir, max_scenes)
