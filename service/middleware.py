@@ -50,7 +50,7 @@ _UNPRINTABLE = re.compile(r'[^\x20-\x7e]|[\\"]')
 def printable(text: str, limit: int = 200) -> str:
     """``text`` for one log line: at most ``limit`` characters, every character outside
     printable ASCII (CR, LF, NUL, non-ASCII), the quote and the backslash escaped
-    (``\\x0a``, ``\\x22``)."""
+    (``\\n``, ``\\x00``, ``\\x22``)."""
     def esc(m: re.Match[str]) -> str:
         c = m.group(0)
         if c == "\\":

@@ -407,3 +407,213 @@ def test_time_options_have_floors_and_finite_ranges() -> None:
             r = c.post("/scenes/s/streams", content=f'{{"sources": {src}, "options": {opts}}}',
                        headers={"content-type": "application/json"})
             assert r.status_code == 422, (opts, r.text)
+
+
+# -- hole 4: long names ------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["C" * 65, "C" * 1_000_000, "a\nb", "a b", "", "é", "a/b"])
+def test_camera_names_follow_the_scene_id_pattern(name: str) -> None:
+    d = _cal().to_dict()
+    d["cameras"][0]["name"] = name
+    with _client() as c:
+        r = c.put("/scenes/n", json={"calibration": d, "depth": "cardboard"})
+        assert r.status_code in (413, 422), r.text
+        assert len(r.text) < 1000  # the answer does not echo the name
+        assert c.get("/scenes").json()["scenes"] == []
+
+
+def test_a_json_scene_body_is_bounded_like_a_multipart_field() -> None:
+    d = _cal().to_dict()
+    d["meta"] = {"pad": "x" * 300_000}
+    with TestClient(create_app(Settings(no_model=True, max_field_bytes=256 * 1024))) as c:
+        r = c.put("/scenes/j", json={"calibration": d, "depth": "cardboard"})
+        assert r.status_code == 413 and "max_field_bytes" in r.json()["detail"]
+        r = c.put("/scenes/j", files={"calibration": ("c.json", json.dumps(d).encode())},
+                  data={"depth": "cardboard"})  # a calibration file part: the same bound
+        assert r.status_code == 422 and "max_field_bytes" in r.json()["detail"]
+
+
+# -- hole 5: slow bodies and heads -------------------------------------------------------------
+def _trickle(host: str, port: int, source: str = "127.0.0.1") -> socket.socket:
+    s = socket.create_connection((host, port), timeout=30, source_address=(source, 0))
+    s.sendall(b"PUT /scenes/x HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+              b"Content-Length: 1000\r\n\r\n{")
+    return s
+
+
+def test_one_client_cannot_take_every_reading_place() -> None:
+    """Bodies trickling from one address: beyond max_reading_per_client that address gets
+    429; another address is still served (it got 503 for the whole body time-out)."""
+    import httpx
+
+    from service.server import serve_in_thread
+
+    settings = Settings(no_model=True, port=0, max_reading=3, max_reading_per_client=2,
+                        body_timeout_s=20.0)
+    with serve_in_thread(settings) as url:
+        host, port = url.removeprefix("http://").split(":")
+        slow = [_trickle(host, int(port)) for _ in range(2)]
+        try:
+            with httpx.Client(base_url=url, timeout=30) as c:
+                wait_for(lambda: c.get("/health").json()["queue"]["reading"] == 2,
+                         "the two slow bodies being read")
+                r = c.put("/scenes/y", json={"calibration": _cal().to_dict()})
+                assert r.status_code == 429 and "max_reading_per_client" in r.text
+                assert r.headers["retry-after"]
+            other = httpx.Client(base_url=url, timeout=30, transport=httpx.HTTPTransport(
+                local_address="127.0.0.2"))
+            with other:
+                r = other.put("/scenes/y", json={"calibration": _cal().to_dict(),
+                                                 "depth": "cardboard"})
+                assert r.status_code == 201, r.text
+        finally:
+            for s in slow:
+                s.close()
+
+
+def test_a_request_head_that_never_ends_is_closed() -> None:
+    from service.server import serve_in_thread
+
+    with serve_in_thread(Settings(no_model=True, port=0, header_timeout_s=0.5)) as url:
+        host, port = url.removeprefix("http://").split(":")
+        for head in (b"", b"GET /health HTTP/1.1\r\nHost: x\r\n", b"GET /he"):
+            s = socket.create_connection((host, int(port)), timeout=10)
+            with s:
+                s.sendall(head)
+                assert s.recv(100) == b""  # closed by the server (not the 10 s time-out)
+        # A whole head is served, and a kept-alive connection gets a new time for the next.
+        s = socket.create_connection((host, int(port)), timeout=10)
+        with s:
+            s.sendall(b"GET /health HTTP/1.1\r\nHost: x\r\n\r\n")
+            assert s.recv(20).startswith(b"HTTP/1.1 200")
+            got = b""
+            while chunk := s.recv(65536):
+                got += chunk
+            # closed after the answer by the head time-out (or keep-alive), never hanging
+
+
+# -- hole 6: event subscribers -----------------------------------------------------------------
+def test_events_of_unknown_scenes_are_404_and_subscribers_are_capped(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """404 for a scene never registered; one subscriber more than a cap is 503; a client
+    that goes away gives its place back."""
+    import httpx
+
+    from service.server import serve_in_thread
+
+    monkeypatch.setenv("DCHM_STREAM_MAX_SUBSCRIBERS_PER_SCENE", "1")
+    monkeypatch.setenv("DCHM_STREAM_MAX_SUBSCRIBERS", "2")
+    with serve_in_thread(Settings(no_model=True, port=0)) as url, \
+            httpx.Client(base_url=url, timeout=30) as c:
+        assert c.get("/scenes/never/events?timeout=1").status_code == 404
+        for sid in ("a", "b", "c"):
+            r = c.put(f"/scenes/{sid}", json={"calibration": _cal().to_dict(),
+                                              "depth": "cardboard"})
+            assert r.status_code == 201
+        opened = []
+        try:
+            for sid in ("a", "b"):
+                resp = c.send(c.build_request("GET", f"/scenes/{sid}/events?timeout=30"),
+                              stream=True)
+                assert resp.status_code == 200
+                opened.append(resp)
+            r = c.get("/scenes/a/events?timeout=1")
+            assert r.status_code == 503 and "PER_SCENE" in r.json()["detail"]
+            assert r.headers["retry-after"]
+            r = c.get("/scenes/c/events?timeout=1")
+            assert r.status_code == 503 and "DCHM_STREAM_MAX_SUBSCRIBERS" in r.text
+        finally:
+            for resp in opened:
+                resp.close()
+        # The clients went away: their places come back (at the next keep-alive, <= 10 s).
+        wait_for(lambda: c.get("/scenes/c/events?timeout=0.2").status_code == 200,
+                 "a place given back")
+
+
+# -- hole 8: the access log --------------------------------------------------------------------
+def test_a_path_cannot_forge_an_access_log_line(caplog: pytest.LogCaptureFixture) -> None:
+    import logging
+
+    with _client() as c, caplog.at_level(logging.INFO, logger="dchm.access"):
+        c.get('/scenes/a%0A127.0.0.1%20%22GET%20/admin%22%20200%0D')
+    lines = [r.getMessage() for r in caplog.records if r.name == "dchm.access"]
+    assert len(lines) == 1
+    assert "\n" not in lines[0] and "\r" not in lines[0] and "a\\n127" in lines[0]
+    assert lines[0].count('"') == 2  # only the log's own quotes
+
+
+# -- hole 9: models of another task --------------------------------------------------------------
+def test_a_model_of_another_task_is_422_and_not_listed_as_depth() -> None:
+    from dchm.models import SHIPPED_MODELS_DIR
+
+    if not (SHIPPED_MODELS_DIR / "person-boxes.json").is_file():
+        pytest.skip("the shipped person-box model is not in this checkout")
+    with TestClient(create_app(Settings(no_model=True))) as c:
+        h = c.get("/health").json()["models"]
+        assert "person-boxes" not in h["available"]
+        assert h["others"]["person-boxes"] == "person-boxes"
+        cal = _cal().to_dict()
+        r = c.put("/scenes/m", json={"calibration": cal, "segmenter": "onnx",
+                                     "segmentation_model": "person-boxes"})
+        assert r.status_code == 422 and "not a segmentation model" in r.json()["detail"]
+        r = c.put("/scenes/m", json={"calibration": cal, "depth_model": "person-boxes"})
+        assert r.status_code == 422 and "not a depth model" in r.json()["detail"]
+
+
+# -- hole 10: the bearer scheme ----------------------------------------------------------------
+def test_the_bearer_scheme_is_case_insensitive() -> None:
+    with TestClient(create_app(Settings(no_model=True, auth_token="s3cret"))) as c:
+        for header in ("Bearer s3cret", "bearer s3cret", "BEARER  s3cret"):
+            assert c.get("/scenes", headers={"Authorization": header}).status_code == 200
+        for header in ("Bearer wrong", "Basic s3cret", "s3cret", "Bearer", ""):
+            assert c.get("/scenes", headers={"Authorization": header}).status_code == 401
+
+
+# -- hole 11: documented statuses --------------------------------------------------------------
+def test_stream_routes_document_what_the_request_edge_answers() -> None:
+    with _client() as c:
+        paths = c.get("/openapi.json").json()["paths"]
+    post = set(paths["/scenes/{scene_id}/streams"]["post"]["responses"])
+    assert {"400", "401", "404", "408", "409", "413", "422", "429", "503"} <= post
+    assert {"404", "503"} <= set(paths["/scenes/{scene_id}/events"]["get"]["responses"])
+    for path, method in (("/detect", "post"), ("/scenes/{scene_id}", "put")):
+        assert "429" in paths[path][method]["responses"]
+
+
+# -- hole 12: a scene deleted while its frame set runs -------------------------------------------
+def test_a_scene_deleted_mid_frame_set_stops_its_stream_cleanly(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.detection as detection
+
+    rt = Runtime(Settings(no_model=True))
+    cal = _cal(cameras=1)
+    rt.register(SceneState(scene_id="g", calibration=cal, backgrounds=None,
+                           segmenter="background", depth="cardboard", method="dchm"))
+    real = detection.detect_parts
+
+    def delete_first(runtime, parts):  # type: ignore[no-untyped-def]
+        runtime.store.delete("g")  # the DELETE lands between the check and the detection
+        return real(runtime, parts)
+
+    monkeypatch.setattr(detection, "detect_parts", delete_first)
+
+    class Camera:
+        def isOpened(self) -> bool:  # noqa: N802
+            return True
+
+        def read(self):  # type: ignore[no-untyped-def]
+            time.sleep(0.02)
+            return True, np.zeros((H, W, 3), np.uint8)
+
+        def get(self, prop: int) -> float:
+            return 0.0
+
+        def release(self) -> None:
+            pass
+
+    m = StreamManager(rt, StreamSettings(allow="192.0.2.0/24"))
+    s = m.start("g", {cal.names[0]: "http://192.0.2.1/v"}, opener=lambda url: Camera())
+    try:
+        wait_for(lambda: not s.running, "the stream to stop")
+        assert s.state == "stopped" and s.error == "the scene was deleted"
+    finally:
+        m.stop_all()

@@ -208,5 +208,26 @@ async def events(
         finally:
             sub.close()
 
-    return StreamingResponse(gen(), media_type="text/event-stream",
-                             headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+    return _EventStream(gen(), sub, media_type="text/event-stream",
+                        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+
+
+class _EventStream(StreamingResponse):
+    """An event stream that gives its subscriber place back however it ends (done, the
+    client gone, cancelled), not when the garbage collector finds its generator."""
+
+    def __init__(self, content: Any, sub: Any, **kw: Any) -> None:
+        super().__init__(content, **kw)
+        self._sub = sub
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            self._sub.close()
+            aclose = getattr(self.body_iterator, "aclose", None)
+            if aclose is not None:
+                try:
+                    await aclose()
+                except RuntimeError:  # still running (cancelled mid-step): it ends itself
+                    pass
