@@ -1,19 +1,29 @@
-"""Fuzz bench: malformed requests of every kind issue 11 lists, against a real ``dchm serve``.
+"""Fuzz bench: malformed requests of every kind issues 11 and 22 list, against a real
+``dchm serve``.
 
-Starts the service in a subprocess (127.0.0.1, a free port, no model; body time-out 2 s),
-registers a small synthetic scene, records the answer to one valid ``POST /detect``, then
-sends ``--requests`` malformed requests (default 1,200), cycling through the kinds below
-with seeded random variations. Passes when every answer is a 4xx, none is a 5xx or a
-client time-out, the server's peak memory (VmHWM) stays under ``--mem-cap-mb``, and the
-valid request gets the same detections afterwards. Prints a table of kinds and statuses.
+Starts the service in a subprocess (127.0.0.1, a free port, no model; body time-out 2 s,
+request-head time-out 2 s, no camera host allowed, memory-only registry), and two loopback
+listeners that record every connection (a "camera" and a redirect to it). Registers small
+synthetic scenes, records the answer to one valid ``POST /detect``, then sends
+``--requests`` malformed requests (default 1,200), cycling through the kinds below with
+seeded random variations. Passes when every answer is a 4xx, none is a 5xx or a client
+time-out, the loopback listeners saw no connection, the server's peak memory (VmHWM)
+stays under ``--mem-cap-mb``, and the valid request gets the same detections afterwards.
+Prints a table of kinds and statuses.
 
     python bench/fuzz_service.py [--requests 1200] [--mem-cap-mb 512] [--seed 11]
 
-Kinds: deep JSON, huge / long / non-finite number literals, wrong JSON types, decompression
-bomb headers (PNG, JPEG, 16-bit mask), corrupt JPEG (truncated, bit flip, garbage scan),
-float / RGB / JPEG masks, too many cameras or labels, config fields naming files, model
-names outside the folder, absurd calibration values, missing / extra / text parts, bad
-content types, broken multipart, bad scene ids, oversized Content-Length, slow bodies.
+Kinds (issue 11): deep JSON, huge / long / non-finite number literals, wrong JSON types,
+decompression bomb headers (PNG, JPEG, 16-bit mask), corrupt JPEG (truncated, bit flip,
+garbage scan), float / RGB / JPEG masks, too many cameras or labels, config fields naming
+files, model names outside the folder, absurd calibration values, missing / extra / text
+parts, bad content types, broken multipart, bad scene ids, oversized Content-Length, slow
+bodies. Issue 22: camera URLs aimed at the loopback listener, the service itself, the
+metadata address, decimal / hex / IPv6-mapped forms, redirects, HLS, other schemes,
+user-info; CR / LF in URLs and paths; stream option bombs (buffer, min_cameras, time
+settings, infinity); name bombs (long camera names, scene ids, JSON bodies); events of
+unknown scenes; bodies trickling from one client (429 past the per-client cap, 408 at the
+body time-out) while another address is served; request heads that never end (closed).
 """
 
 from __future__ import annotations
@@ -268,8 +278,74 @@ class Cases:
         return ("PUT", "/scenes/t", {"content": b"a=1", "headers": {
             "content-type": "text/plain"}})
 
+    # -- issue 22 ----------------------------------------------------------------------
+    def stream(self, sources: dict[str, str], options: dict | None = None):  # type: ignore[no-untyped-def]
+        body: dict = {"sources": sources}
+        if options is not None:
+            body["options"] = options
+        return ("POST", "/scenes/st/streams", {"json": body})
+
+    def ssrf(self):  # type: ignore[no-untyped-def]
+        lp, sp = self.listen_port, self.service_port
+        url = str(self.rng.choice([
+            f"http://127.0.0.1:{lp}/cam", f"http://2130706433:{lp}/cam",
+            f"http://0x7f000001:{lp}/cam", f"http://0177.0.0.1:{lp}/cam",
+            f"http://[::1]:{lp}/cam", f"http://[::ffff:127.0.0.1]:{lp}/cam",
+            f"http://localhost:{sp}/health", f"http://127.0.0.1:{sp}/scenes",
+            f"http://127.0.0.1:{self.redirect_port}/cam", f"rtsp://127.0.0.1:{lp}/s",
+            f"rtsps://127.0.0.1:{lp}/s", f"https://127.0.0.1:{lp}/live.m3u8",
+            "http://169.254.169.254/latest/meta-data/", "http://metadata.google.internal/",
+            "file:///etc/passwd", "gopher://127.0.0.1:25/", "ftp://127.0.0.1/x",
+            f"http://user:pw@127.0.0.1:{lp}/", "concat:a.mkv|b.mkv", "/etc/passwd",
+            "../../etc/passwd", "http://[::1", "http://:80/"]))
+        cams = self.stream_names
+        return self.stream({c: url for c in cams})
+
+    def injection(self):  # type: ignore[no-untyped-def]
+        k = self.rng.integers(3)
+        if k == 0:
+            tail = str(self.rng.choice(["\r\nX-Injected: 1", "%0d%0aX-Injected: 1", "%0A",
+                                        "\x00", " OPTIONS", "\t", "\u00e9"]))
+            return self.stream({c: f"rtsp://10.0.0.1/s{tail}" for c in self.stream_names})
+        if k == 1:
+            return ("GET", "/scenes/a%0A127.0.0.1%20%22GET%20/x%22%20200", {})
+        return ("GET", "/scenes/%0D%0Aforged/events", {})
+
+    def stream_bombs(self):  # type: ignore[no-untyped-def]
+        opts = [{"buffer": 256, "min_cameras": 2}, {"min_cameras": 10**9}, {"buffer": 10**6},
+                {"reconnect_s": 0.001}, {"stall_s": 1e308}, {"tolerance_s": -1},
+                {"late_s": 1e9}, {"buffer": 0}, {"max_frame_sets": 0}, {"policy": "all"},
+                {"tracker": {"gate_m": "x"}}, {"sync": "never"}]
+        o = opts[int(self.rng.integers(len(opts)))]
+        if self.rng.random() < 0.2:  # Infinity as JSON text
+            body = ('{"sources": {' + ", ".join(f'"{c}": "http://10.0.0.1/v"'
+                                                for c in self.stream_names)
+                    + '}, "options": {"stall_s": Infinity}}')
+            return ("POST", "/scenes/st/streams", {"content": body.encode(), "headers": {
+                "content-type": "application/json"}})
+        return self.stream({c: "http://10.0.0.1/v" for c in self.stream_names}, o)
+
+    def name_bombs(self):  # type: ignore[no-untyped-def]
+        k = self.rng.integers(4)
+        d = json.loads(json.dumps(self.cal))
+        if k == 0:
+            d["cameras"][0]["name"] = "C" * int(self.rng.choice([65, 4096, 900_000]))
+            return self.put_json(json.dumps({"calibration": d}))
+        if k == 1:
+            d["meta"] = {"pad": "x" * 1_200_000}
+            return self.put_json(json.dumps({"calibration": d}))
+        if k == 2:
+            return ("PUT", "/scenes/" + "s" * int(self.rng.choice([65, 5000])),
+                    {"json": {"calibration": d}})
+        return self.stream({"C" * 100_000: "http://10.0.0.1/v"})
+
+    def events(self):  # type: ignore[no-untyped-def]
+        sid = f"never{self.rng.integers(10**6)}"
+        return ("GET", f"/scenes/{sid}/events?timeout=1", {})
+
     KINDS = ("deep_json", "number_literal", "wrong_types", "bomb", "corrupt_jpeg",
-             "bad_masks", "too_many", "paths", "absurd_values", "parts", "transport")
+             "bad_masks", "too_many", "paths", "absurd_values", "parts", "transport",
+             "ssrf", "injection", "stream_bombs", "name_bombs", "events")
 
 
 def raw_requests(port: int, n: int, timeout: float, length: int) -> list[int]:
@@ -288,6 +364,98 @@ def raw_requests(port: int, n: int, timeout: float, length: int) -> list[int]:
             out.append(int(head.split()[1]) if head.startswith(b"HTTP/") else -1)
         except (OSError, ValueError, IndexError):
             out.append(-1)
+        finally:
+            s.close()
+    return out
+
+
+class Recorder:
+    """A loopback TCP listener that counts every connection made to it (the service must
+    make none) and answers each with ``answer``."""
+
+    def __init__(self, answer: bytes = b"HTTP/1.0 200 OK\r\n\r\n") -> None:
+        import threading
+
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(64)
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.answer = answer
+        self.connections = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                continue
+            self.connections += 1
+            with conn:
+                try:
+                    conn.settimeout(1.0)
+                    conn.recv(4096)
+                    conn.sendall(self.answer)
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.sock.close()
+
+
+def _status(sock: socket.socket) -> int:
+    try:
+        head = sock.recv(64)
+        return int(head.split()[1]) if head.startswith(b"HTTP/") else -1
+    except (OSError, ValueError, IndexError):
+        return -1
+
+
+def trickle(port: int, n: int, seconds: float, during=None) -> list[int]:  # type: ignore[no-untyped-def]
+    """``n`` bodies from 127.0.0.1 trickling 10 bytes a second for ``seconds``: the statuses
+    (429 at once past the per-client cap, 408 at the body time-out). ``during()`` runs
+    while they hold their places (another client's request)."""
+    socks = []
+    for _ in range(n):
+        s = socket.create_connection(("127.0.0.1", port), timeout=30)
+        s.sendall(b"PUT /scenes/tr HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                  b"Content-Length: 100000\r\n\r\n{")
+        socks.append(s)
+    time.sleep(0.3)
+    extra = during() if during is not None else None
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        for s in socks:
+            try:
+                s.sendall(b" ")
+            except OSError:
+                pass
+        time.sleep(0.1)
+    out = [_status(s) for s in socks]
+    for s in socks:
+        s.close()
+    return out if extra is None else [*out, extra]
+
+
+def open_heads(port: int, n: int, wait_s: float) -> list[str]:
+    """``n`` connections that send part of a request head and never the rest: ``closed``
+    when the server closes them within ``wait_s`` seconds, else ``open``."""
+    socks = []
+    for k in range(n):
+        s = socket.create_connection(("127.0.0.1", port), timeout=wait_s)
+        s.sendall([b"", b"GET /health HTTP/1.1\r\nHost: x\r\n", b"POST /det"][k % 3])
+        socks.append(s)
+    out = []
+    for s in socks:
+        try:
+            out.append("closed" if s.recv(64) == b"" else "answered")
+        except OSError:
+            out.append("open")
         finally:
             s.close()
     return out
@@ -313,8 +481,13 @@ def main(argv: list[str] | None = None) -> int:
                                                     height=H, seed=5))
         ds = Dataset.open(Path(tmp) / "site")
         port = _free_port()
+        camera = Recorder()
+        redirect = Recorder(f"HTTP/1.0 302 Found\r\nLocation: http://127.0.0.1:{camera.port}"
+                            "/cam\r\n\r\n".encode())
         env = {**os.environ, "PYTHONPATH": str(REPO), "DCHM_BODY_TIMEOUT_S": "2",
-               "DCHM_ACCESS_LOG": "false", "DCHM_MAX_QUEUE": "16"}
+               "DCHM_ACCESS_LOG": "false", "DCHM_MAX_QUEUE": "16",
+               "DCHM_HEADER_TIMEOUT_S": "2", "DCHM_STATE_DIR": ":memory:",
+               "DCHM_STREAM_ALLOW": "", "DCHM_MAX_READING_PER_CLIENT": "8"}
         server = subprocess.Popen([sys.executable, "-m", "dchm.cli", "serve", "--no-model",
                                    "--port", str(port)], env=env, cwd=tmp,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -324,10 +497,14 @@ def main(argv: list[str] | None = None) -> int:
 
             wait_healthy(url, 60)
             cases = Cases(ds, rng)
+            cases.listen_port, cases.redirect_port = camera.port, redirect.port
+            cases.service_port, cases.stream_names = port, list(cases.names)
             with httpx.Client(base_url=url, timeout=args.timeout) as c:
                 r = c.put("/scenes/fz", files=[cases.cal_part(json.dumps(cases.cal))],
                           data={"depth": "cardboard", "segmenter": "given"})
                 r.raise_for_status()
+                r = c.put("/scenes/st", json={"calibration": cases.cal, "depth": "cardboard"})
+                r.raise_for_status()  # a scene that may stream (segmenter background)
 
                 def valid() -> list[dict]:
                     files = [*cases.views(), *[(f"mask_{n}", ("m.png", b, "image/png"))
@@ -361,25 +538,53 @@ def main(argv: list[str] | None = None) -> int:
                 huge = raw_requests(port, 4, args.timeout, 10**12)
                 table["huge_length"].update(huge)
                 bad += [f"huge_length: status {s}" for s in huge if s != 413]
+
+                def other_client() -> int:  # another address, while one client trickles
+                    with httpx.Client(base_url=url, timeout=args.timeout,
+                                      transport=httpx.HTTPTransport(
+                                          local_address="127.0.0.2")) as o:
+                        return o.put("/scenes/other", json={
+                            "calibration": cases.cal, "depth": "cardboard"}).status_code
+
+                got = trickle(port, 12, 2.5, during=other_client)
+                served = got.pop()
+                table["trickle"].update(got)
+                bad += [f"trickle: status {s}" for s in got if s not in (408, 429)]
+                if got.count(429) != 4:
+                    bad.append(f"trickle: {got.count(429)} of 12 answered 429, expected 4 "
+                               "(per-client cap 8)")
+                table["other_client"][served] += 1
+                if served not in (200, 201):
+                    bad.append(f"other_client: status {served} while one client trickled")
+                heads = open_heads(port, 6, 10.0)
+                table["open_head"].update(heads)
+                bad += [f"open_head: {h}" for h in heads if h != "closed"]
                 elapsed = time.perf_counter() - t0
                 after = valid()
                 peak = _vmhwm_mb(server.pid)
         finally:
+            camera.close()
+            redirect.close()
             server.terminate()
             try:
                 server.wait(10)
             except subprocess.TimeoutExpired:
                 server.kill()
-    total = sum(sum(v.values()) for v in table.values())
+    total = sum(sum(v.values()) for k, v in table.items() if k not in ("open_head",
+                                                                        "other_client"))
     print(f"{total} malformed requests in {elapsed:.1f} s (seed {args.seed})")
     print(f"{'kind':<16} statuses")
     for kind, counts in table.items():
         print(f"{kind:<16} " + ", ".join(f"{s}: {n}" for s, n in sorted(counts.items())))
-    n5 = sum(n for v in table.values() for s, n in v.items() if s >= 500)
+    n5 = sum(n for v in table.values() for s, n in v.items() if isinstance(s, int) and s >= 500)
     nto = sum(v.get(-1, 0) for v in table.values())
-    print(f"5xx: {n5}; time-outs: {nto}; other non-4xx: {len(bad) - n5 - nto}")
+    print(f"5xx: {n5}; time-outs: {nto}; other failures: {len(bad) - n5 - nto}")
     print(f"server peak memory (VmHWM): {peak:.0f} MiB (after set-up {mem0:.0f} MiB; "
           f"cap {args.mem_cap_mb:.0f} MiB)")
+    reached = camera.connections + redirect.connections
+    print(f"connections to the loopback listeners (no host allowed): {reached}")
+    if reached:
+        bad.append(f"ssrf: {reached} connections to hosts not allowed")
     same = before == after
     print(f"valid request before and after: {len(before)} detections, "
           f"{'same answer' if same else 'DIFFERENT answer'}")
