@@ -369,45 +369,6 @@ def raw_requests(port: int, n: int, timeout: float, length: int) -> list[int]:
     return out
 
 
-class Recorder:
-    """A loopback TCP listener that counts every connection made to it (the service must
-    make none) and answers each with ``answer``."""
-
-    def __init__(self, answer: bytes = b"HTTP/1.0 200 OK\r\n\r\n") -> None:
-        import threading
-
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.listen(64)
-        self.sock.settimeout(0.2)
-        self.port = self.sock.getsockname()[1]
-        self.answer = answer
-        self.connections = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._thread.start()
-
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self.sock.accept()
-            except OSError:
-                continue
-            self.connections += 1
-            with conn:
-                try:
-                    conn.settimeout(1.0)
-                    conn.recv(4096)
-                    conn.sendall(self.answer)
-                except OSError:
-                    pass
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
-        self.sock.close()
-
-
 def _status(sock: socket.socket) -> int:
     try:
         head = sock.recv(64)
@@ -474,6 +435,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from dchm.datasets import Dataset
     from dchm.simulation import SceneConfig, write_scene
+    from service.loopback import ConnectionRecorder
 
     rng = np.random.default_rng(args.seed)
     with tempfile.TemporaryDirectory() as tmp:
@@ -481,8 +443,8 @@ def main(argv: list[str] | None = None) -> int:
                                                     height=H, seed=5))
         ds = Dataset.open(Path(tmp) / "site")
         port = _free_port()
-        camera = Recorder()
-        redirect = Recorder(f"HTTP/1.0 302 Found\r\nLocation: http://127.0.0.1:{camera.port}"
+        camera = ConnectionRecorder()
+        redirect = ConnectionRecorder(f"HTTP/1.0 302 Found\r\nLocation: http://127.0.0.1:{camera.port}"
                             "/cam\r\n\r\n".encode())
         env = {**os.environ, "PYTHONPATH": str(REPO), "DCHM_BODY_TIMEOUT_S": "2",
                "DCHM_ACCESS_LOG": "false", "DCHM_MAX_QUEUE": "16",

@@ -22,7 +22,7 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 __all__ = ["EventBus", "Subscription", "TooManySubscribers", "format_sse", "install",
-           "uninstall", "pop_frame_set"]
+           "uninstall", "forget_stream_state", "pop_frame_set"]
 
 
 class TooManySubscribers(RuntimeError):
@@ -172,6 +172,20 @@ def install(app: Any, runtime: Any, settings: Any | None = None) -> None:
     app.state.events = bus
     app.state.streams = manager
     manager.restore()
+
+
+def forget_stream_state(app: Any, scene: str) -> None:
+    """A scene was deleted: its stream stops (it notices by itself; stopped here at once),
+    its newest answer and its stream figures are dropped."""
+    from .stream_metrics import STREAM_STATS
+
+    manager = getattr(app.state, "streams", None)
+    if manager is not None:
+        manager.stop(scene)
+    bus = getattr(app.state, "events", None)
+    if bus is not None:
+        bus.forget(scene)
+    STREAM_STATS.forget(scene)
 
 
 def uninstall(app: Any) -> None:

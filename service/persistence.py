@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import json
 import sqlite3
-import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +25,7 @@ import numpy as np
 
 from dchm.calibration import Calibration
 
-from .state import InMemorySceneStore, SceneState, SceneStore, SceneStoreFull, StreamSpec
+from .state import InMemorySceneStore, SceneState, SceneStore, StreamSpec
 
 __all__ = ["SqliteSceneStore", "open_store", "MEMORY", "DB_NAME"]
 
@@ -77,30 +75,27 @@ def _rgb(png: bytes) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-class SqliteSceneStore:
+class SqliteSceneStore(InMemorySceneStore):
     """A :class:`SceneStore` in ``<folder>/scenes.sqlite3``, bounded to ``max_scenes``.
 
-    Reads go to an in-memory copy loaded at start (the database is written through, and
-    read only when the service starts), so a detection never waits for the disk.
+    The in-memory store's copy is loaded at start and written through (its ``_keep_*``
+    hooks), so reads and detections never wait for the disk; a write that fails on disk
+    changes nothing in memory either.
     """
 
     def __init__(self, folder: str | Path, max_scenes: int = 256) -> None:
+        super().__init__(max_scenes)
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.path = self.folder / DB_NAME
-        self._max = int(max_scenes)
-        self._lock = threading.Lock()
         self._db = sqlite3.connect(str(self.path), check_same_thread=False,
                                    isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_SCHEMA)
-        self._scenes: dict[str, SceneState] = {}
-        self._streams: dict[str, StreamSpec] = {}
         self._load()
 
-    # -- start -------------------------------------------------------------------------
     def _load(self) -> None:
         bgs: dict[str, dict[str, np.ndarray]] = {}
         for sid, cam, png in self._db.execute("SELECT scene_id, camera, png FROM backgrounds"):
@@ -132,73 +127,30 @@ class SqliteSceneStore:
             raise
         cur.execute("COMMIT")
 
-    # -- the SceneStore protocol ----------------------------------------------------------
-    def get(self, scene_id: str) -> SceneState | None:
-        with self._lock:
-            return self._scenes.get(scene_id)
+    # -- the write-through hooks (called under the store's lock) --------------------------
+    def _keep_scene(self, stored: SceneState) -> None:
+        sid = stored.scene_id
+        writes: list[tuple[str, tuple[Any, ...]]] = [
+            ("DELETE FROM scenes WHERE scene_id = ?", (sid,)),  # its backgrounds and stream
+            ("INSERT INTO scenes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",  # go with it
+             (sid, stored.revision, stored.created, json.dumps(stored.calibration.to_dict()),
+              stored.segmenter, stored.depth, stored.method, json.dumps(stored.config),
+              stored.depth_model, stored.segmentation_model)),
+            ("INSERT OR REPLACE INTO meta VALUES ('revision', ?)", (stored.revision,)),
+        ]
+        writes += [("INSERT INTO backgrounds VALUES (?, ?, ?)", (sid, cam, _png(img)))
+                   for cam, img in (stored.backgrounds or {}).items()]
+        self._write(writes)
 
-    def put(self, state: SceneState) -> SceneState:
-        with self._lock:
-            if state.scene_id not in self._scenes and len(self._scenes) >= self._max:
-                raise SceneStoreFull(f"scene store full ({self._max} scenes); delete one "
-                                     f"before adding {state.scene_id!r}")
-            revision = self._revision + 1
-            stored = SceneState(
-                scene_id=state.scene_id, calibration=state.calibration,
-                backgrounds=state.backgrounds, segmenter=state.segmenter, depth=state.depth,
-                method=state.method, config=dict(state.config), depth_model=state.depth_model,
-                segmentation_model=state.segmentation_model, revision=revision,
-                created=time.time())
-            sid = stored.scene_id
-            writes: list[tuple[str, tuple[Any, ...]]] = [
-                ("DELETE FROM scenes WHERE scene_id = ?", (sid,)),
-                ("INSERT INTO scenes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                 (sid, revision, stored.created, json.dumps(stored.calibration.to_dict()),
-                  stored.segmenter, stored.depth, stored.method, json.dumps(stored.config),
-                  stored.depth_model, stored.segmentation_model)),
-                ("INSERT OR REPLACE INTO meta VALUES ('revision', ?)", (revision,)),
-            ]
-            writes += [("INSERT INTO backgrounds VALUES (?, ?, ?)", (sid, cam, _png(img)))
-                       for cam, img in (stored.backgrounds or {}).items()]
-            self._write(writes)  # the old row's backgrounds and stream go with it (cascade)
-            self._revision = revision
-            self._scenes[sid] = stored
-            self._streams.pop(sid, None)
-            return stored
+    def _keep_delete(self, scene_id: str) -> None:
+        self._write([("DELETE FROM scenes WHERE scene_id = ?", (scene_id,))])
 
-    def delete(self, scene_id: str) -> bool:
-        with self._lock:
-            if scene_id not in self._scenes:
-                return False
-            self._write([("DELETE FROM scenes WHERE scene_id = ?", (scene_id,))])
-            self._scenes.pop(scene_id, None)
-            self._streams.pop(scene_id, None)
-            return True
-
-    def ids(self) -> list[str]:
-        with self._lock:
-            return sorted(self._scenes)
-
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._scenes)
-
-    def put_stream(self, scene_id: str, spec: StreamSpec) -> None:
-        text = json.dumps(spec)
-        with self._lock:
-            if scene_id not in self._scenes:
-                return
-            self._write([("INSERT OR REPLACE INTO streams VALUES (?, ?)", (scene_id, text))])
-            self._streams[scene_id] = json.loads(text)
-
-    def delete_stream(self, scene_id: str) -> None:
-        with self._lock:
-            if self._streams.pop(scene_id, None) is not None:
-                self._write([("DELETE FROM streams WHERE scene_id = ?", (scene_id,))])
-
-    def streams(self) -> dict[str, StreamSpec]:
-        with self._lock:
-            return json.loads(json.dumps(self._streams))
+    def _keep_stream(self, scene_id: str, spec: StreamSpec | None) -> None:
+        if spec is None:
+            self._write([("DELETE FROM streams WHERE scene_id = ?", (scene_id,))])
+        else:
+            self._write([("INSERT OR REPLACE INTO streams VALUES (?, ?)",
+                          (scene_id, json.dumps(spec)))])
 
     def close(self) -> None:
         with self._lock:

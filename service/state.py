@@ -18,7 +18,7 @@ import copy
 import re
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -97,6 +97,12 @@ class SceneState:
     revision: int = 0
     created: float = field(default_factory=time.time)
 
+    def stored(self, revision: int) -> SceneState:
+        """This scene as a store keeps it: its own copy of the config, ``revision``, and
+        the time it was stored as ``created``."""
+        return replace(self, config=dict(self.config), revision=int(revision),
+                       created=time.time())
+
 
 @runtime_checkable
 class SceneStore(Protocol):
@@ -130,7 +136,12 @@ class SceneStore(Protocol):
 
 
 class InMemorySceneStore:
-    """A :class:`SceneStore` in this process's memory, bounded to ``max_scenes``."""
+    """A :class:`SceneStore` in this process's memory, bounded to ``max_scenes``.
+
+    A store that also keeps the registry elsewhere (:class:`~service.persistence.
+    SqliteSceneStore`) overrides the ``_keep_*`` hooks: each is called under the lock,
+    before memory changes, and a write it refuses (raises) changes nothing.
+    """
 
     def __init__(self, max_scenes: int = 256) -> None:
         self._scenes: dict[str, SceneState] = {}
@@ -139,6 +150,17 @@ class InMemorySceneStore:
         self._max = int(max_scenes)
         self._revision = 0
 
+    # -- where else the registry is kept (nowhere here) -----------------------------------
+    def _keep_scene(self, stored: SceneState) -> None:
+        """``stored`` replaces any scene of its id (and that scene's stream)."""
+
+    def _keep_delete(self, scene_id: str) -> None:
+        """The scene and its stream definition are gone."""
+
+    def _keep_stream(self, scene_id: str, spec: StreamSpec | None) -> None:
+        """The scene's stream definition is ``spec`` (``None``: none)."""
+
+    # -- the protocol ---------------------------------------------------------------------
     def get(self, scene_id: str) -> SceneState | None:
         with self._lock:
             return self._scenes.get(scene_id)
@@ -150,37 +172,34 @@ class InMemorySceneStore:
                     f"scene store full ({self._max} scenes); delete one before adding "
                     f"{state.scene_id!r}"
                 )
-            self._revision += 1
-            stored = SceneState(
-                scene_id=state.scene_id,
-                calibration=state.calibration,
-                backgrounds=state.backgrounds,
-                segmenter=state.segmenter,
-                depth=state.depth,
-                method=state.method,
-                config=dict(state.config),
-                depth_model=state.depth_model,
-                segmentation_model=state.segmentation_model,
-                revision=self._revision,
-                created=time.time(),
-            )
+            stored = state.stored(self._revision + 1)
+            self._keep_scene(stored)
+            self._revision = stored.revision
             self._scenes[state.scene_id] = stored
             self._streams.pop(state.scene_id, None)  # a new revision stops its stream
             return stored
 
     def delete(self, scene_id: str) -> bool:
         with self._lock:
+            if scene_id not in self._scenes:
+                return False
+            self._keep_delete(scene_id)
             self._streams.pop(scene_id, None)
-            return self._scenes.pop(scene_id, None) is not None
+            del self._scenes[scene_id]
+            return True
 
     def put_stream(self, scene_id: str, spec: StreamSpec) -> None:
+        spec = copy.deepcopy(dict(spec))
         with self._lock:
             if scene_id in self._scenes:
-                self._streams[scene_id] = copy.deepcopy(dict(spec))
+                self._keep_stream(scene_id, spec)
+                self._streams[scene_id] = spec
 
     def delete_stream(self, scene_id: str) -> None:
         with self._lock:
-            self._streams.pop(scene_id, None)
+            if scene_id in self._streams:
+                self._keep_stream(scene_id, None)
+                del self._streams[scene_id]
 
     def streams(self) -> dict[str, StreamSpec]:
         with self._lock:

@@ -55,6 +55,16 @@ class StreamStats:
         with self._lock:
             self.active[scene] = max(0, self.active[scene] - 1)
 
+    def forget(self, scene: str) -> None:
+        """Drop a deleted scene's series (its label values do not outlive it)."""
+        with self._lock:
+            for table in (self.active, self.frame_sets, self.sets_skipped,
+                          self.latency_buckets, self.latency_sum):
+                table.pop(scene, None)
+            for table2 in (self.frames_read, self.frames_skipped):
+                for key in [k for k in table2 if k[0] == scene]:
+                    del table2[key]
+
     def read(self, scene: str, camera: str) -> None:
         with self._lock:
             self.frames_read[(scene, camera)] += 1

@@ -9,18 +9,19 @@ import json
 import math
 import shutil
 import socket
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from fastapi.testclient import TestClient
 
 from dchm.calibration import Calibration
 from dchm.simulation import SceneConfig, generate_scene
 from service.core.config import Settings
+from service.loopback import ConnectionRecorder
 from service.main import create_app
 from service.mjpeg import MjpegCapture
 from service.runtime import Runtime
@@ -37,63 +38,12 @@ from service.streams import (
 W, H = 64, 48
 
 
-def wait_for(cond: Callable[[], bool], what: str, timeout: float = 20.0) -> None:
-    """Poll ``cond``; fail naming ``what`` after ``timeout`` s (a bound, not a measure)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for: {what}")
-
-
-class Listener:
-    """A TCP server on 127.0.0.1 that records every connection and answers each with
-    ``answer`` (bytes, or a callable writing to the socket), then closes it."""
-
-    def __init__(self, answer: bytes | Callable[[socket.socket], None] = b"") -> None:
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.listen(16)
-        self.sock.settimeout(0.2)
-        self.port = self.sock.getsockname()[1]
-        self.answer = answer
-        self.connections = 0
-        self.requests: list[bytes] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._thread.start()
-
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self.sock.accept()
-            except OSError:
-                continue
-            self.connections += 1
-            with conn:
-                conn.settimeout(2.0)
-                try:
-                    self.requests.append(conn.recv(4096))
-                    if callable(self.answer):
-                        self.answer(conn)
-                    elif self.answer:
-                        conn.sendall(self.answer)
-                except OSError:
-                    pass
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
-        self.sock.close()
-
-
 @pytest.fixture()
 def listener():
-    made: list[Listener] = []
+    made: list[ConnectionRecorder] = []
 
-    def make(answer: bytes | Callable[[socket.socket], None] = b"") -> Listener:
-        made.append(Listener(answer))
+    def make(answer: bytes | Callable[[socket.socket], None] = b"") -> ConnectionRecorder:
+        made.append(ConnectionRecorder(answer))
         return made[-1]
 
     yield make
@@ -284,6 +234,23 @@ def test_total_stream_memory_is_bounded() -> None:
         assert r.status_code == 409 and "DCHM_STREAM_MAX_TOTAL_STREAM_MB" in r.json()["detail"]
         assert c.delete("/scenes/a/streams").status_code == 200
         assert c.post("/scenes/b/streams", json={"sources": src}).status_code == 201
+
+
+class _BlackCamera:
+    """A camera that opens and gives a black frame every 20 ms."""
+
+    def isOpened(self) -> bool:  # noqa: N802
+        return True
+
+    def read(self):  # type: ignore[no-untyped-def]
+        time.sleep(0.02)
+        return True, np.zeros((H, W, 3), np.uint8)
+
+    def get(self, prop: int) -> float:
+        return 0.0
+
+    def release(self) -> None:
+        pass
 
 
 class _NeverOpens:
@@ -596,24 +563,32 @@ def test_a_scene_deleted_mid_frame_set_stops_its_stream_cleanly(
 
     monkeypatch.setattr(detection, "detect_parts", delete_first)
 
-    class Camera:
-        def isOpened(self) -> bool:  # noqa: N802
-            return True
-
-        def read(self):  # type: ignore[no-untyped-def]
-            time.sleep(0.02)
-            return True, np.zeros((H, W, 3), np.uint8)
-
-        def get(self, prop: int) -> float:
-            return 0.0
-
-        def release(self) -> None:
-            pass
-
     m = StreamManager(rt, StreamSettings(allow="192.0.2.0/24"))
-    s = m.start("g", {cal.names[0]: "http://192.0.2.1/v"}, opener=lambda url: Camera())
+    s = m.start("g", {cal.names[0]: "http://192.0.2.1/v"}, opener=lambda url: _BlackCamera())
     try:
         wait_for(lambda: not s.running, "the stream to stop")
         assert s.state == "stopped" and s.error == "the scene was deleted"
     finally:
         m.stop_all()
+
+
+def test_a_deleted_scene_leaves_no_stream_series_or_answer() -> None:
+    """Label values do not outlive their scene (hole 4's /metrics growth): DELETE /scenes
+    stops its stream at once and drops its figures and newest answer."""
+    from service.stream_metrics import STREAM_STATS
+
+    cal = _cal()
+    with _client(allow="192.0.2.0/24") as c:
+        _register(c, cal, "gone")
+        c.app.state.streams.opener = lambda url: _BlackCamera()
+        r = c.post("/scenes/gone/streams", json={"sources": {
+            n: "http://192.0.2.1/v" for n in cal.names}})
+        assert r.status_code == 201, r.text
+        wait_for(lambda: c.get("/scenes/gone/streams").json()["frame_sets"] >= 1,
+                 "a frame set")
+        assert 'scene="gone"' in c.get("/metrics").text
+        assert c.delete("/scenes/gone").status_code == 200
+        assert c.get("/scenes/gone/streams").status_code == 404
+        assert 'scene="gone"' not in c.get("/metrics").text
+        assert "gone" not in c.app.state.events.last
+        assert not any(k.startswith("gone/") for k in STREAM_STATS.snapshot()["frames_read"])

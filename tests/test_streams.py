@@ -10,13 +10,13 @@ import socket
 import subprocess
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
+from conftest import wait_for
 
 from dchm.calibration import Calibration
 from dchm.cli import main as cli_main
@@ -38,17 +38,6 @@ from service.streams import (
 )
 
 W, H = 64, 48
-
-
-def wait_for(cond: Callable[[], bool], what: str, timeout: float = 20.0) -> None:
-    """Poll ``cond`` until true; fail naming ``what`` after ``timeout`` s (a bound on the
-    test's running time, not a measurement)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for: {what}")
 
 
 # -- video files and `dchm run` --------------------------------------------------------------

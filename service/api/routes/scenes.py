@@ -20,6 +20,7 @@ from fastapi import Path as PathParam
 
 from ...choices import DEPTHS, METHODS, SEGMENTERS
 from ...errors import ServiceInputError
+from ...events import forget_stream_state
 from ...forms import (
     Parts,
     check_background_parts,
@@ -226,11 +227,12 @@ def get_scene(scene_id: SceneId, store: StoreDep) -> SceneSummary:
 @router.delete("/{scene_id}", response_model=SceneSummary,
                responses=error_responses(401, 404),
                summary="Forget a scene")
-def delete_scene(scene_id: SceneId, runtime: RuntimeDep) -> SceneSummary:
+def delete_scene(scene_id: SceneId, runtime: RuntimeDep, request: Request) -> SceneSummary:
     state = runtime.store.get(scene_id)
     if state is None or not runtime.store.delete(scene_id):
         raise HTTPException(404, f"unknown scene {scene_id!r}")
     runtime.forget(scene_id)
+    forget_stream_state(request.app, scene_id)
     return scene_summary(state)
 
 
