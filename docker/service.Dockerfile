@@ -9,7 +9,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     DCHM_HOST=0.0.0.0 \
-    DCHM_PORT=8000
+    DCHM_PORT=8000 \
+    DCHM_STATE_DIR=/var/lib/dchm
 
 WORKDIR /app
 
@@ -32,8 +33,13 @@ COPY models ./models
 # The service extra only: fastapi, uvicorn, python-multipart, pydantic(-settings), httpx,
 # simplejpeg, prometheus-client, swagger-ui-bundle-v2.
 RUN pip install '.[service]' \
-    && useradd --create-home --uid 10001 dchm
+    && useradd --create-home --uid 10001 dchm \
+    && mkdir -p /var/lib/dchm && chown dchm /var/lib/dchm
 
+# The scene registry (SQLite; scenes and streams come back after a restart): mount a
+# volume here to keep it across containers. Camera URLs need DCHM_STREAM_ALLOW (the
+# camera hosts / networks); see docs/security.md.
+VOLUME /var/lib/dchm
 USER dchm
 EXPOSE 8000
 

@@ -17,8 +17,9 @@ Answer = bytes | Callable[[socket.socket], None]
 
 class ConnectionRecorder:
     """A TCP server on 127.0.0.1 (a free port, :attr:`port`) in a daemon thread: counts
-    each connection (:attr:`connections`), keeps its first bytes (:attr:`requests`),
-    answers with ``answer`` (bytes, or a callable writing to the socket) and closes it."""
+    each connection (:attr:`connections`) and closes it after answering: ``answer`` bytes
+    are sent once the first bytes came (kept in :attr:`requests`); a callable ``answer``
+    gets the socket as it is (it reads and writes what it likes)."""
 
     def __init__(self, answer: Answer = b"HTTP/1.0 200 OK\r\n\r\n") -> None:
         self.sock = socket.socket()
@@ -44,12 +45,13 @@ class ConnectionRecorder:
             with conn:
                 conn.settimeout(2.0)
                 try:
-                    self.requests.append(conn.recv(4096))
-                    if callable(self.answer):
+                    if callable(self.answer):  # it reads what it needs itself
                         self.answer(conn)
-                    elif self.answer:
+                        continue
+                    self.requests.append(conn.recv(4096))
+                    if self.answer:
                         conn.sendall(self.answer)
-                except OSError:
+                except OSError:  # ssl.SSLError included
                     pass
 
     def close(self) -> None:

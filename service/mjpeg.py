@@ -16,6 +16,7 @@ size; an IP camera's ``multipart/x-mixed-replace`` stream needs neither. So
 from __future__ import annotations
 
 import http.client
+import socket
 import ssl
 from typing import Any
 
@@ -40,13 +41,15 @@ class MjpegError(Exception):
 class MjpegCapture:
     """A ``cv2.VideoCapture``-like reader of one MJPEG-over-HTTP source.
 
-    ``target``: the parsed URL (``host`` is the address that was checked);
-    ``host_header``: the ``Host`` header to send; ``max_pixels``: the largest frame
+    ``target``: the parsed URL; ``address``: where to connect (the address the source
+    policy checked; ``None``: ``target.host``), while TLS checks the certificate against
+    ``target.host``; ``host_header``: the ``Host`` header to send; ``max_pixels``: the largest frame
     decoded, W x H (``None``: no limit but ``max_part_bytes``); ``timeout_s``: connect and
     read time-out, seconds. ``error`` holds why it failed, for the camera's status.
     """
 
     def __init__(self, target: ParsedURL, *, host_header: str, max_part_bytes: int,
+                 address: str | None = None,
                  max_pixels: int | None = None, timeout_s: float = 5.0,
                  tls_verify: bool = True) -> None:
         self.error: str | None = None
@@ -56,24 +59,27 @@ class MjpegCapture:
         self._resp: http.client.HTTPResponse | None = None
         self._conn: http.client.HTTPConnection | None = None
         try:
-            self._open(target, host_header, timeout_s, tls_verify)
+            self._open(target, address or target.host, host_header, timeout_s, tls_verify)
         except (OSError, http.client.HTTPException, MjpegError) as exc:
             self.error = f"{type(exc).__name__}: {exc}" if not isinstance(exc, MjpegError) \
                 else str(exc)
             self.release()
 
-    def _open(self, t: ParsedURL, host_header: str, timeout_s: float, tls_verify: bool
-              ) -> None:
+    def _open(self, t: ParsedURL, address: str, host_header: str, timeout_s: float,
+              tls_verify: bool) -> None:
+        conn = http.client.HTTPConnection(address, t.port, timeout=timeout_s)
+        self._conn = conn
         if t.scheme == "https":
             ctx = ssl.create_default_context()
             if not tls_verify:
                 ctx.check_hostname = False
                 ctx.verify_mode = ssl.CERT_NONE
-            conn: http.client.HTTPConnection = http.client.HTTPSConnection(
-                t.host, t.port, timeout=timeout_s, context=ctx)
-        else:
-            conn = http.client.HTTPConnection(t.host, t.port, timeout=timeout_s)
-        self._conn = conn
+            raw = socket.create_connection((address, t.port), timeout=timeout_s)
+            try:
+                conn.sock = ctx.wrap_socket(raw, server_hostname=t.host)
+            except BaseException:
+                raw.close()
+                raise
         conn.putrequest("GET", t.target, skip_host=True, skip_accept_encoding=True)
         conn.putheader("Host", host_header)
         conn.putheader("Accept", "multipart/x-mixed-replace, multipart/mixed")

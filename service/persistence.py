@@ -159,7 +159,13 @@ class SqliteSceneStore(InMemorySceneStore):
 
 def open_store(state_dir: str | Path | None, max_scenes: int) -> SceneStore:
     """The scene store a setting names: ``None`` or ``":memory:"`` -> in memory only; a
-    folder -> :class:`SqliteSceneStore` there (created if missing)."""
+    folder -> :class:`SqliteSceneStore` there (created if missing). A folder that cannot be
+    created is an ``OSError``, a database that cannot be used a ``ValueError`` (``dchm
+    serve`` prints either as one line and exits 2)."""
     if state_dir is None or str(state_dir) in ("", MEMORY):
         return InMemorySceneStore(max_scenes)
-    return SqliteSceneStore(state_dir, max_scenes)
+    try:
+        return SqliteSceneStore(state_dir, max_scenes)
+    except sqlite3.Error as exc:  # a file that is not a database, a locked one
+        raise ValueError(f"state folder {state_dir}: {DB_NAME} cannot be used ({exc}); set "
+                         "DCHM_STATE_DIR to another folder, or ':memory:'") from None

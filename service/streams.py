@@ -59,7 +59,7 @@ from dchm.tracking import Tracker, TrackerConfig
 from .forms import Parts
 from .mjpeg import MjpegCapture
 from .runtime import Prepared, Runtime, ServiceInputError, run_detector
-from .sources import URL_SCHEMES, SourcePolicy, SourceRefused, is_hls, parse_url
+from .sources import URL_SCHEMES, SourcePolicy, SourceRefused, is_hls
 from .state import SceneState
 from .stream_metrics import STREAM_STATS
 
@@ -138,6 +138,12 @@ class StreamSettings(BaseSettings):
     @classmethod
     def _empty_is_none(cls, v: object) -> object:
         return None if v == "" else v
+
+    @field_validator("allow")
+    @classmethod
+    def _allow_list(cls, v: str) -> str:
+        SourcePolicy.from_text(v)  # a bad entry is a bad setting, named at start
+        return v
 
     def policy(self) -> SourcePolicy:
         """The URL allow list (:class:`service.sources.SourcePolicy`)."""
@@ -365,31 +371,38 @@ def ffmpeg_capture(source: str, protocols: str, timeout_s: float = 5.0) -> Captu
                 os.environ[_FFMPEG_ENV] = old
 
 
-def service_opener(settings: StreamSettings, max_pixels: int | None = None) -> Opener:
-    """How the service opens a source it was asked for: ``http(s)://`` by
+def service_opener(settings: StreamSettings, policy: SourcePolicy,
+                   max_pixels: int | None = None) -> Opener:
+    """How the service opens a source it was asked for. A URL passes ``policy`` first,
+    on every (re)connect, and the checked address is what is opened: ``http(s)://`` by
     :class:`service.mjpeg.MjpegCapture` (no redirects, bounded parts, at most
-    ``max_pixels`` per frame), RTSP and (allowed) HLS by FFmpeg restricted to their
-    protocols, files by FFmpeg with the ``file`` protocol only."""
+    ``max_pixels`` per frame; TLS checked against the URL's host), RTSP and (allowed)
+    HLS by FFmpeg restricted to their protocols; files by FFmpeg with the ``file``
+    protocol only. A refusal raises :class:`~service.sources.SourceRefused`."""
 
     def open_source(source: str) -> Capture:
         if not is_url(source):
             return ffmpeg_capture(source, FFMPEG_PROTOCOLS["file"], settings.open_timeout_s)
-        p = parse_url(source)
+        checked = policy.check(source)
+        p = checked.parsed
         if is_hls(p.target):
-            return ffmpeg_capture(source, FFMPEG_PROTOCOLS["hls"], settings.open_timeout_s)
+            return ffmpeg_capture(checked.url, FFMPEG_PROTOCOLS["hls"],
+                                  settings.open_timeout_s)
         if p.scheme in ("http", "https"):
-            return MjpegCapture(p, host_header=source.split("://", 1)[1].split("/", 1)[0],
+            return MjpegCapture(p, address=checked.address,
+                                host_header=source.split("://", 1)[1].split("/", 1)[0],
                                 max_part_bytes=settings.max_part_bytes, max_pixels=max_pixels,
                                 timeout_s=settings.open_timeout_s,
                                 tls_verify=settings.tls_verify)
-        return ffmpeg_capture(source, FFMPEG_PROTOCOLS[p.scheme], settings.open_timeout_s)
+        return ffmpeg_capture(checked.url, FFMPEG_PROTOCOLS[p.scheme], settings.open_timeout_s)
 
     return open_source
 
 
 def guarded(policy: SourcePolicy, opener: Opener) -> Opener:
-    """``opener`` behind the policy: every (re)connect of a URL checks it again (DNS
-    included) and opens the address that was checked; a refusal raises
+    """Any ``opener`` (a test's fake, say) behind the policy as :func:`service_opener`
+    is: every (re)connect of a URL checks it again (DNS included) and ``opener`` gets the
+    URL with the checked address; a refusal raises
     :class:`~service.sources.SourceRefused` (the camera keeps ``reconnecting``)."""
 
     def open_checked(source: str) -> Capture:
@@ -1026,9 +1039,11 @@ class StreamManager:
         base = opener or self.opener
         if allow_any_file:
             chosen = base or open_capture
+        elif base is not None:
+            chosen = guarded(self.policy, base)
         else:
-            chosen = guarded(self.policy, base or service_opener(
-                self.settings, self.runtime.settings.max_image_pixels))
+            chosen = service_opener(self.settings, self.policy,
+                                    self.runtime.settings.max_image_pixels)
         need = stream_bytes(scene.calibration, srcs, opts.buffer, self.settings.max_part_bytes)
         mib = 1024 * 1024
         if need > self.settings.max_stream_mb * mib:

@@ -592,3 +592,57 @@ def test_a_deleted_scene_leaves_no_stream_series_or_answer() -> None:
         assert 'scene="gone"' not in c.get("/metrics").text
         assert "gone" not in c.app.state.events.last
         assert not any(k.startswith("gone/") for k in STREAM_STATS.snapshot()["frames_read"])
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
+def test_https_cameras_connect_to_the_checked_address_with_the_name_for_tls(
+        tmp_path: Path) -> None:
+    """The checked address is dialled; TLS still names the URL's host (SNI, and the
+    certificate is checked against it unless tls_verify is off)."""
+    import ssl
+    import subprocess
+
+    cert, key = tmp_path / "c.pem", tmp_path / "k.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+                    "-subj", "/CN=cam.test", "-addext", "subjectAltName=DNS:cam.test",
+                    "-keyout", str(key), "-out", str(cert)], check=True,
+                   capture_output=True)
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.load_cert_chain(cert, key)
+    names: list[str | None] = []
+    ctx.sni_callback = lambda sock, name, c: names.append(name)
+    from dchm.imageio import encode_image
+
+    jpg = encode_image(np.zeros((H, W, 3), np.uint8), ".jpg")
+
+    def answer(conn: socket.socket) -> None:
+        with ctx.wrap_socket(conn, server_side=True) as tls:
+            tls.recv(4096)
+            tls.sendall(b"HTTP/1.0 200 OK\r\nContent-Type: multipart/x-mixed-replace; "
+                        b"boundary=f\r\n\r\n--f\r\nContent-Type: image/jpeg\r\n"
+                        b"Content-Length: " + str(len(jpg)).encode() + b"\r\n\r\n" + jpg)
+
+    li = ConnectionRecorder(answer)
+    try:
+        url = parse_url(f"https://cam.test:{li.port}/v")
+        cap = MjpegCapture(url, address="127.0.0.1", host_header="cam.test",
+                           max_part_bytes=1 << 20, tls_verify=True)
+        assert not cap.isOpened() and "CERTIFICATE_VERIFY_FAILED" in (cap.error or "")
+        cap = MjpegCapture(url, address="127.0.0.1", host_header="cam.test",
+                           max_part_bytes=1 << 20, tls_verify=False)
+        assert cap.isOpened(), cap.error
+        ok, img = cap.read()
+        assert ok and img.shape == (H, W, 3)
+        assert names == ["cam.test", "cam.test"]
+    finally:
+        li.close()
+
+
+def test_a_bad_allow_list_is_a_bad_setting() -> None:
+    from pydantic import ValidationError
+
+    for bad in ("not a host!", "10.0.0.0/33", "999.1.2.3"):
+        with pytest.raises(ValidationError, match="allow list"):
+            StreamSettings(allow=bad)
+    assert StreamSettings(allow="10.0.0.0/24 cam1.site.lan, ::1").policy().describe() == \
+        "10.0.0.0/24, ::1/128, cam1.site.lan"

@@ -70,9 +70,11 @@ def run(args: argparse.Namespace) -> int:
 
     from service.main import create_app
     from service.runtime import Runtime
+    from service.streams import StreamSettings
 
     try:
         settings = settings_from_args(args)
+        StreamSettings()  # DCHM_STREAM_* checked now (a bad allow list: one line, exit 2)
     except ValidationError as exc:
         raise ValueError(f"bad settings: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}"
                          ) from None

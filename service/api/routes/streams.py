@@ -12,6 +12,12 @@
   frame set (frame set id, timestamp, detections with track ids and their pixel positions
   per camera, tracks, per-stage timings, skipped count) and an ``end`` message when the
   stream stops. ``?limit=N`` closes after N frame sets, ``?timeout=S`` after S seconds.
+  404 for a scene not registered; 503 past the subscriber caps (per scene and in all,
+  ``DCHM_STREAM_MAX_SUBSCRIBERS*``), counted when the request comes.
+
+URL sources must pass the operator's allow list (``DCHM_STREAM_ALLOW``,
+:mod:`service.sources`); a started stream's definition is kept in the scene store, so a
+restarted service starts it again.
 """
 
 from __future__ import annotations
