@@ -254,9 +254,9 @@ def hole12() -> str:
                            segmenter="background", depth="cardboard", method="dchm"))
     real = detection.detect_parts
 
-    def delete_first(runtime, parts):  # type: ignore[no-untyped-def]
+    def delete_first(runtime, parts, *more):  # type: ignore[no-untyped-def]
         runtime.store.delete("g")
-        return real(runtime, parts)
+        return real(runtime, parts, *more)
 
     class Camera:
         def isOpened(self) -> bool:  # noqa: N802

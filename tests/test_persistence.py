@@ -97,6 +97,15 @@ def test_a_restarted_runtime_rebuilds_its_scenes(tmp_path: Path) -> None:
     assert again.detector_for(again.store.get("a")) is not None
 
 
+#: What a scene summary says about learning, not the registry (learned again after a start).
+LEARNED = ("learning", "learned_keys")
+
+
+def _registry(summary: dict) -> dict:
+    """A scene summary without what the detector learned since (not stored by design)."""
+    return {k: v for k, v in summary.items() if k not in LEARNED}
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -150,8 +159,8 @@ def test_kill_9_mid_stream_then_start_again(tmp_path: Path) -> None:
         wait_healthy(url, 60)
         with httpx.Client(base_url=url, timeout=30) as c:
             assert c.get("/scenes").json()["scenes"] == ["late", "site"]
-            assert c.get("/scenes/site").json() == before
-            assert c.get("/scenes/late").json() == last.json()
+            assert _registry(c.get("/scenes/site").json()) == _registry(before)
+            assert _registry(c.get("/scenes/late").json()) == _registry(last.json())
             st = c.get("/scenes/site/streams")
             assert st.status_code == 200 and st.json()["state"] == "running"
             for _ in range(600):
@@ -167,7 +176,7 @@ def test_kill_9_mid_stream_then_start_again(tmp_path: Path) -> None:
         wait_healthy(url, 60)
         with httpx.Client(base_url=url, timeout=30) as c:
             assert c.get("/scenes/site/streams").status_code == 404
-            assert c.get("/scenes/site").json() == before
+            assert _registry(c.get("/scenes/site").json()) == _registry(before)
     finally:
         server.kill()
         server.wait(10)

@@ -557,9 +557,9 @@ def test_a_scene_deleted_mid_frame_set_stops_its_stream_cleanly(
                            segmenter="background", depth="cardboard", method="dchm"))
     real = detection.detect_parts
 
-    def delete_first(runtime, parts):  # type: ignore[no-untyped-def]
+    def delete_first(runtime, parts, *more):  # type: ignore[no-untyped-def]
         runtime.store.delete("g")  # the DELETE lands between the check and the detection
-        return real(runtime, parts)
+        return real(runtime, parts, *more)
 
     monkeypatch.setattr(detection, "detect_parts", delete_first)
 
