@@ -42,7 +42,8 @@ bench-train: $(VENV)/.stamp-all
 bench-schema: $(VENV)/.stamp-all
 	$(PY) bench/schemathesis_run.py --max-examples 25
 
-# >= 1,000 malformed requests against the running service: all 4xx, no 5xx, bounded memory.
+# >= 1,000 malformed requests against the running service: all 4xx, no 5xx, no connection
+# to a camera host not allowed, bounded memory (issues 11 and 22).
 bench-fuzz: $(VENV)/.stamp-all
 	$(PY) bench/fuzz_service.py
 
