@@ -240,23 +240,12 @@ def hole11() -> str:
 
 
 def hole12() -> str:
+    """Through the API: the stream's frame set is being detected when the scene goes."""
     import numpy as np
 
     import service.detection as detection
-    from service.core.config import Settings
-    from service.runtime import Runtime
-    from service.state import SceneState
-    from service.streams import StreamManager, StreamSettings
 
-    rt = Runtime(Settings(no_model=True))
-    cal = _cal(cameras=1)
-    rt.register(SceneState(scene_id="g", calibration=cal, backgrounds=None,
-                           segmenter="background", depth="cardboard", method="dchm"))
-    real = detection.detect_parts
-
-    def delete_first(runtime, parts, *more):  # type: ignore[no-untyped-def]
-        runtime.store.delete("g")
-        return real(runtime, parts, *more)
+    shape = (48, 64, 3)
 
     class Camera:
         def isOpened(self) -> bool:  # noqa: N802
@@ -264,7 +253,7 @@ def hole12() -> str:
 
         def read(self):  # type: ignore[no-untyped-def]
             time.sleep(0.02)
-            return True, np.zeros((cal.cameras[0].height, cal.cameras[0].width, 3), np.uint8)
+            return True, np.zeros(shape, np.uint8)
 
         def get(self, prop: int) -> float:
             return 0.0
@@ -272,19 +261,29 @@ def hole12() -> str:
         def release(self) -> None:
             pass
 
-    detection.detect_parts = delete_first
+    os.environ["DCHM_STREAM_ALLOW"] = "192.0.2.0/24"  # an older tree ignores it
+    real = detection.detect_parts
     logging.getLogger("service.streams").setLevel(logging.CRITICAL)
     try:
-        m = StreamManager(rt, StreamSettings(allow="192.0.2.0/24"))
-        s = m.start("g", {cal.names[0]: "http://192.0.2.1/v"}, opener=lambda u: Camera())
-        for _ in range(500):
-            if not s.running:
-                break
-            time.sleep(0.02)
-        m.stop_all()
+        with _client() as c:
+            cal = _cal(cameras=1)
+            _put(c, "g", cal)
+            store = c.app.state.runtime.store
+            detection.detect_parts = lambda rt, parts, *more: (
+                store.delete("g"), real(rt, parts, *more))[1]
+            c.app.state.streams.opener = lambda url: Camera()
+            c.post("/scenes/g/streams", json={"sources": {cal.names[0]: "http://192.0.2.1/v"}})
+            st: dict = {}
+            for _ in range(500):
+                st = c.get("/scenes/g/streams").json()
+                if st.get("state") not in ("starting", "running"):
+                    break
+                time.sleep(0.02)
     finally:
         detection.detect_parts = real
-    return f"scene deleted during a frame set: stream {s.state} ({(s.error or '')[:50]})"
+        os.environ.pop("DCHM_STREAM_ALLOW", None)
+    return (f"scene deleted during a frame set: stream {st.get('state')} "
+            f"({(st.get('error') or '')[:50]})")
 
 
 def hole13(repo: Path) -> str:

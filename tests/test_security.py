@@ -57,6 +57,15 @@ def _cal(cameras: int = 2, width: int = W, height: int = H) -> Calibration:
     return Calibration(cal.cameras[:cameras], cal.ground, {})
 
 
+def _runtime_with(sid: str) -> tuple[Runtime, Calibration]:
+    """A runtime (no model) with one registered one-camera scene ``sid``."""
+    rt = Runtime(Settings(no_model=True))
+    cal = _cal(cameras=1)
+    rt.register(SceneState(scene_id=sid, calibration=cal, backgrounds=None,
+                           segmenter="background", depth="cardboard", method="dchm"))
+    return rt, cal
+
+
 def _client(**stream: object) -> TestClient:
     """The app with the given stream settings (nothing from the environment)."""
     return TestClient(create_app(Settings(no_model=True),
@@ -112,10 +121,7 @@ def test_redirects_are_not_followed(listener) -> None:
                       b"boundary=x\r\n\r\n")
     redirect = listener(f"HTTP/1.0 302 Found\r\nLocation: http://127.0.0.1:{target.port}"
                         f"/cam\r\nContent-Length: 0\r\n\r\n".encode())
-    rt = Runtime(Settings(no_model=True))
-    cal = _cal(cameras=1)
-    rt.register(SceneState(scene_id="r", calibration=cal, backgrounds=None,
-                           segmenter="background", depth="cardboard", method="dchm"))
+    rt, cal = _runtime_with("r")
     m = StreamManager(rt, StreamSettings(allow="127.0.0.1", min_reconnect_s=0.05))
     s = m.start("r", {cal.names[0]: f"http://127.0.0.1:{redirect.port}/cam"},
                 {"reconnect_s": 0.05})
@@ -132,10 +138,7 @@ def test_the_policy_is_checked_again_on_every_reconnect() -> None:
     """DNS that changes after the start (rebinding): the reconnect is refused, the opener
     never sees the new address."""
     answers = {"cam.lan": "10.0.0.5"}
-    rt = Runtime(Settings(no_model=True))
-    cal = _cal(cameras=1)
-    rt.register(SceneState(scene_id="d", calibration=cal, backgrounds=None,
-                           segmenter="background", depth="cardboard", method="dchm"))
+    rt, cal = _runtime_with("d")
     m = StreamManager(rt, StreamSettings(allow="10.0.0.0/24", min_reconnect_s=0.02))
     m.policy.resolver = lambda host, port: [answers[host]]
     opened: list[str] = []
@@ -551,10 +554,7 @@ def test_a_scene_deleted_mid_frame_set_stops_its_stream_cleanly(
         monkeypatch: pytest.MonkeyPatch) -> None:
     import service.detection as detection
 
-    rt = Runtime(Settings(no_model=True))
-    cal = _cal(cameras=1)
-    rt.register(SceneState(scene_id="g", calibration=cal, backgrounds=None,
-                           segmenter="background", depth="cardboard", method="dchm"))
+    rt, cal = _runtime_with("g")
     real = detection.detect_parts
 
     def delete_first(runtime, parts, *more):  # type: ignore[no-untyped-def]
