@@ -14,10 +14,11 @@ detector the runtime builds from a scene (see :mod:`service.runtime`), keyed by 
 
 from __future__ import annotations
 
+import copy
 import re
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -34,15 +35,31 @@ __all__ = [
     "InMemorySceneStore",
     "SceneStoreFull",
     "valid_scene_id",
+    "NAME_PATTERN",
+    "MAX_NAME_CHARS",
+    "valid_name",
+    "StreamSpec",
 ]
 
-#: Allowed scene ids: 1 to 64 of letters, digits, ``_`` and ``-``.
-SCENE_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
-_SCENE_ID_RE = re.compile(SCENE_ID_PATTERN)
+#: Longest scene id or camera name, characters.
+MAX_NAME_CHARS = 64
+#: The one pattern of scene ids and camera names: 1 to 64 of letters, digits, ``_``, ``-``
+#: (they become URL path segments, part names, log fields and metric labels).
+NAME_PATTERN = rf"^[A-Za-z0-9_-]{{1,{MAX_NAME_CHARS}}}$"
+SCENE_ID_PATTERN = NAME_PATTERN
+_NAME_RE = re.compile(NAME_PATTERN)
+
+#: A stored stream definition: ``{"sources": {camera: source}, "options": {...}}``.
+StreamSpec = dict[str, Any]
+
+
+def valid_name(name: object) -> bool:
+    """Whether ``name`` is a valid scene id / camera name (:data:`NAME_PATTERN`)."""
+    return isinstance(name, str) and bool(_NAME_RE.fullmatch(name))
 
 
 def valid_scene_id(scene_id: str) -> bool:
-    return bool(_SCENE_ID_RE.fullmatch(scene_id))
+    return valid_name(scene_id)
 
 
 class SceneStoreFull(RuntimeError):
@@ -80,10 +97,18 @@ class SceneState:
     revision: int = 0
     created: float = field(default_factory=time.time)
 
+    def stored(self, revision: int) -> SceneState:
+        """This scene as a store keeps it: its own copy of the config, ``revision``, and
+        the time it was stored as ``created``."""
+        return replace(self, config=dict(self.config), revision=int(revision),
+                       created=time.time())
+
 
 @runtime_checkable
 class SceneStore(Protocol):
-    """Where scenes live. Implementations must be safe to call from several threads."""
+    """Where scenes and their stream definitions live. Implementations must be safe to
+    call from several threads, and a write must be durable when it returns (a service
+    answers after it)."""
 
     def get(self, scene_id: str) -> SceneState | None: ...
 
@@ -91,22 +116,51 @@ class SceneStore(Protocol):
         """Store ``state`` (replacing one with the same id); returns it with its revision."""
         ...
 
-    def delete(self, scene_id: str) -> bool: ...
+    def delete(self, scene_id: str) -> bool:
+        """Forget a scene and its stream definition."""
+        ...
 
     def ids(self) -> list[str]: ...
 
     def __len__(self) -> int: ...
 
+    def put_stream(self, scene_id: str, spec: StreamSpec) -> None:
+        """Keep the stream definition of a scene (replacing its previous one)."""
+        ...
+
+    def delete_stream(self, scene_id: str) -> None: ...
+
+    def streams(self) -> dict[str, StreamSpec]:
+        """Scene id -> stream definition, for every scene that has one."""
+        ...
+
 
 class InMemorySceneStore:
-    """A :class:`SceneStore` in this process's memory, bounded to ``max_scenes``."""
+    """A :class:`SceneStore` in this process's memory, bounded to ``max_scenes``.
+
+    A store that also keeps the registry elsewhere (:class:`~service.persistence.
+    SqliteSceneStore`) overrides the ``_keep_*`` hooks: each is called under the lock,
+    before memory changes, and a write it refuses (raises) changes nothing.
+    """
 
     def __init__(self, max_scenes: int = 256) -> None:
         self._scenes: dict[str, SceneState] = {}
+        self._streams: dict[str, StreamSpec] = {}
         self._lock = threading.Lock()
         self._max = int(max_scenes)
         self._revision = 0
 
+    # -- where else the registry is kept (nowhere here) -----------------------------------
+    def _keep_scene(self, stored: SceneState) -> None:
+        """``stored`` replaces any scene of its id (and that scene's stream)."""
+
+    def _keep_delete(self, scene_id: str) -> None:
+        """The scene and its stream definition are gone."""
+
+    def _keep_stream(self, scene_id: str, spec: StreamSpec | None) -> None:
+        """The scene's stream definition is ``spec`` (``None``: none)."""
+
+    # -- the protocol ---------------------------------------------------------------------
     def get(self, scene_id: str) -> SceneState | None:
         with self._lock:
             return self._scenes.get(scene_id)
@@ -118,26 +172,38 @@ class InMemorySceneStore:
                     f"scene store full ({self._max} scenes); delete one before adding "
                     f"{state.scene_id!r}"
                 )
-            self._revision += 1
-            stored = SceneState(
-                scene_id=state.scene_id,
-                calibration=state.calibration,
-                backgrounds=state.backgrounds,
-                segmenter=state.segmenter,
-                depth=state.depth,
-                method=state.method,
-                config=dict(state.config),
-                depth_model=state.depth_model,
-                segmentation_model=state.segmentation_model,
-                revision=self._revision,
-                created=time.time(),
-            )
+            stored = state.stored(self._revision + 1)
+            self._keep_scene(stored)
+            self._revision = stored.revision
             self._scenes[state.scene_id] = stored
+            self._streams.pop(state.scene_id, None)  # a new revision stops its stream
             return stored
 
     def delete(self, scene_id: str) -> bool:
         with self._lock:
-            return self._scenes.pop(scene_id, None) is not None
+            if scene_id not in self._scenes:
+                return False
+            self._keep_delete(scene_id)
+            self._streams.pop(scene_id, None)
+            del self._scenes[scene_id]
+            return True
+
+    def put_stream(self, scene_id: str, spec: StreamSpec) -> None:
+        spec = copy.deepcopy(dict(spec))
+        with self._lock:
+            if scene_id in self._scenes:
+                self._keep_stream(scene_id, spec)
+                self._streams[scene_id] = spec
+
+    def delete_stream(self, scene_id: str) -> None:
+        with self._lock:
+            if scene_id in self._streams:
+                self._keep_stream(scene_id, None)
+                del self._streams[scene_id]
+
+    def streams(self) -> dict[str, StreamSpec]:
+        with self._lock:
+            return copy.deepcopy(self._streams)
 
     def ids(self) -> list[str]:
         with self._lock:

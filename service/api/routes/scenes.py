@@ -20,6 +20,7 @@ from fastapi import Path as PathParam
 
 from ...choices import DEPTHS, METHODS, SEGMENTERS
 from ...errors import ServiceInputError
+from ...events import forget_stream_state
 from ...forms import (
     Parts,
     check_background_parts,
@@ -197,12 +198,16 @@ def _register(scene_id: str, runtime: Runtime, *, parts: Parts | None = None,
 
 @router.put("/{scene_id}", response_model=SceneSummary, responses={
     201: {"model": SceneSummary, "description": "scene created"},
-    **error_responses(400, 401, 408, 409, 413, 415, 422, 503)},
+    **error_responses(400, 401, 408, 409, 413, 415, 422, 429, 503)},
     summary="Register (or replace) a scene", openapi_extra=_PUT_BODY)
 async def put_scene(scene_id: SceneId, request: Request, response: Response,
                     runtime: RuntimeDep) -> SceneSummary:
     if request.headers.get("content-type", "").startswith("application/json"):
         raw = await request.body()
+        limit = runtime.settings.max_field_bytes
+        if len(raw) > limit:  # as bounded as a multipart field
+            raise HTTPException(413, f"JSON body of {len(raw)} bytes is larger than the limit "
+                                     f"of {limit} bytes (setting max_field_bytes)")
         (stored, existed), _ = await runtime.admission.run(
             lambda: _register(scene_id, runtime, raw=raw))
     else:
@@ -226,11 +231,12 @@ def get_scene(scene_id: SceneId, runtime: RuntimeDep) -> SceneSummary:
 @router.delete("/{scene_id}", response_model=SceneSummary,
                responses=error_responses(401, 404),
                summary="Forget a scene")
-def delete_scene(scene_id: SceneId, runtime: RuntimeDep) -> SceneSummary:
+def delete_scene(scene_id: SceneId, runtime: RuntimeDep, request: Request) -> SceneSummary:
     state = runtime.store.get(scene_id)
     if state is None or not runtime.store.delete(scene_id):
         raise HTTPException(404, f"unknown scene {scene_id!r}")
     runtime.forget(scene_id)
+    forget_stream_state(request.app, scene_id)
     return scene_summary(state)
 
 
