@@ -17,6 +17,8 @@ from collections.abc import Sequence
 COMMANDS: dict[str, str] = {
     "simulate": "dchm.commands.simulate",
     "evaluate": "dchm.commands.evaluate",
+    "config": "dchm.commands.config",
+    "calibration": "dchm.commands.calibration",
     "serve": "service.commands.serve",
     "replay": "service.commands.replay",
     "demo": "service.commands.demo",

@@ -1,7 +1,8 @@
 """Detector settings: one dataclass per stage, composed in :class:`DetectorConfig`.
 
-Every threshold of the inference pipeline (DESIGN.md steps 1 to 8) is a named field here,
-with its unit and the paper's default where the paper gives one (``tau_vis = 0.05``).
+Every threshold of the inference pipeline (the 8 steps of docs/ARCHITECTURE.md, "The
+pipeline") is a named field here, with its unit and the paper's default where the paper
+gives one (``tau_vis = 0.05``).
 Validation happens in one place per dataclass (``__post_init__``) and raises
 :class:`ConfigError` naming the field. ``DetectorConfig.from_dict`` / ``to_dict`` give the
 JSON form the service stores with a registered scene; unknown keys are an error.
@@ -65,7 +66,7 @@ def _choice(obj: Any, name: str, options: tuple[str, ...]) -> None:
 
 @dataclass(frozen=True)
 class SegmentationConfig:
-    """Person segmentation per view (DESIGN.md step 2).
+    """Person segmentation per view (pipeline step 2).
 
     kind: ``"background"`` (default, no weights), ``"onnx"`` (YOLO-seg export) or
         ``"given"`` (masks supplied with the request / read from a dataset).
@@ -110,8 +111,10 @@ class SegmentationConfig:
         noisy footage keeps it (``NoisyFootageConfig.open_radius``).
     min_area: smallest kept blob, fraction of the image area (unitless).
     onnx_model: path of a YOLO-seg ONNX model (``kind="onnx"``).
-    onnx_conf: person score threshold; onnx_iou: NMS IoU; onnx_mask_threshold: mask logit
-        probability threshold (all unitless, Ultralytics defaults 0.25 / 0.7 / 0.5).
+    onnx_conf: person score threshold (unitless, Ultralytics default 0.25).
+    onnx_iou: NMS IoU of the YOLO-seg boxes (unitless, Ultralytics default 0.7).
+    onnx_mask_threshold: mask logit probability threshold (unitless, Ultralytics default
+        0.5).
     """
 
     kind: Literal["background", "onnx", "given"] = "background"
@@ -176,7 +179,7 @@ class SegmentationConfig:
 
 @dataclass(frozen=True)
 class DepthConfig:
-    """Depth per view (DESIGN.md step 3).
+    """Depth per view (pipeline step 3).
 
     kind: ``"cardboard"`` (geometric baseline, no model), ``"onnx"`` (model + card) or
         ``"oracle"`` (ground-truth depth supplied with each frame set).
@@ -230,7 +233,7 @@ class DepthConfig:
 
 @dataclass(frozen=True)
 class FusionConfig:
-    """Back-projection and the cross-view foreground filter (DESIGN.md steps 4-5).
+    """Back-projection and the cross-view foreground filter (pipeline steps 4-5).
 
     max_side: processing resolution, longest image side in pixels (views are scaled down,
         never up, and the intrinsics with them). A per-site choice for 1080p cameras that
@@ -247,6 +250,9 @@ class FusionConfig:
         rejections (static occluders hide people from some views; 0 = the paper's rule).
         0.75 (was 0.5) together with ``occlusion_ratio``: once occluders no longer confirm
         ghosts, a real confirmation may excuse more (MultiviewX sample 64.2 -> 66.0).
+    min_confirmations: a point that other views see must also land on foreground in at
+        least this many of them (or in all that see it, when fewer do); 0 = off (noisy
+        footage uses ``NoisyFootageConfig.min_confirmations``).
     min_height, max_height: world z range of kept points, metres (points below the ground or
         above a person are depth errors). min_height 0.1 (was -0.2): a shadow or a floor
         patch lifted onto the floor lands at one ground spot in every view, a ghost that
@@ -290,7 +296,7 @@ class FusionConfig:
 
 @dataclass(frozen=True)
 class MatchingConfig:
-    """Multi-view label matching with visibility (DESIGN.md step 6).
+    """Multi-view label matching with visibility (pipeline step 6).
 
     tau_vis: a Gaussian is visible at a pixel when its blending weight
         ``alpha * transmittance`` exceeds this (unitless; paper 0.05).
@@ -316,7 +322,7 @@ class MatchingConfig:
 
 @dataclass(frozen=True)
 class ClusteringConfig:
-    """Per-ID DBSCAN, confidence, ground NMS and area crop (DESIGN.md steps 7-8).
+    """Per-ID DBSCAN, confidence, ground NMS and area crop (pipeline steps 7-8).
 
     tau_cluster: an ID needs more than this many points to be clustered (points).
     eps: DBSCAN neighbourhood radius on the ground plane, metres.
@@ -324,7 +330,7 @@ class ClusteringConfig:
     nms_radius: detections closer than this on the ground suppress the weaker, metres.
     person_width, person_height: the body a person can cover, metres; with the pixel
         footprint at each view's distance it gives the points a fully visible person would
-        yield, which normalises the confidence (DESIGN.md "Few views per person").
+        yield, which normalises the confidence.
     clip_expected: the expected points count only the part of a person's footprint inside
         the image (our addition, off by default): a person whom the image's edge cuts gives
         the points of what it shows, not of a whole body. It won a little and lost a
@@ -578,7 +584,7 @@ class FootpointConfig:
 @dataclass(frozen=True)
 class BoxFeetConfig:
     """Feet from person boxes where the masks lost the legs (our addition, not in the paper;
-    :mod:`dchm.box_feet`, DESIGN.md step 3).
+    :mod:`dchm.box_feet`, pipeline step 3).
 
     The shipped person detector (``models/person-boxes.onnx``, SSDLite) runs on each view at
     processing resolution; a box that holds a blob whose lowest pixels lie well above the

@@ -376,8 +376,9 @@ class CompensationConfig:
         fraction of its area is already covered (guess 0.3).
     point_step: source person pixels are subsampled every ``point_step`` pixels per axis.
     dbscan_eps: DBSCAN radius on the target image, as a fraction of the image diagonal
-        (0.02); dbscan_min_samples: DBSCAN core points (5). Points outside clusters and
-        clusters other than the largest of a group are dropped as outliers.
+        (0.02). Points outside clusters and clusters other than the largest of a group are
+        dropped as outliers.
+    dbscan_min_samples: DBSCAN core points (5).
     depth_tolerance: projected points farther than the target view's visible surface
         (ground depth) by more than this fraction are occluded / behind ground and dropped.
     hull_dilation: the hull of the projected points is dilated by this many pixels (3).

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from service.choices import DEPTHS, METHODS
@@ -33,7 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "background/ folder, the per-camera consensus of its frames (the colour most "
                    "frames agree on), none (online), or "
                    "auto = dataset if present else median")
-    p.add_argument("--config", default=None, help="DetectorConfig overrides, JSON")
+    p.add_argument("--config", default=None, metavar="FILE|JSON",
+                   help="DetectorConfig overrides: a .json / .yaml file or inline JSON "
+                        "(`dchm config` prints every setting)")
     p.add_argument("--model", default=None, help="ONNX depth model for --local (default: the "
                    "shipped one)")
     p.add_argument("--model-name", default=None,
@@ -62,12 +63,11 @@ def run(args: argparse.Namespace) -> int:
         logging.getLogger("httpx").setLevel(logging.WARNING)
     from pathlib import Path
 
+    from dchm.configfile import load_config_arg
     from dchm.datasets import Dataset
     from service.replay import HttpBackend, LocalBackend, ReplayOptions, replay
 
-    config = json.loads(args.config) if args.config else {}
-    if not isinstance(config, dict):
-        raise ValueError("--config: expected a JSON object")
+    config = load_config_arg(args.config)
     ds = Dataset.open(args.dataset, annotation_offset=args.annotation_offset)
     opts = ReplayOptions(split=args.split, segmenter=args.segmenter, depth=args.depth,
                          method=args.method, background=args.background, scene_id=args.scene,

@@ -51,8 +51,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help="stop after SECONDS")
     p.add_argument("--depth", choices=["onnx", "cardboard"], default=None,
                    help="default: onnx with the shipped model, else cardboard")
-    p.add_argument("--config", default=None, help="DetectorConfig overrides, JSON")
-    p.add_argument("--tracker", default=None, help="TrackerConfig overrides, JSON")
+    p.add_argument("--config", default=None, metavar="FILE|JSON",
+                   help="DetectorConfig overrides: a .json / .yaml file or inline JSON")
+    p.add_argument("--tracker", default=None, metavar="FILE|JSON",
+                   help="TrackerConfig overrides: a .json / .yaml file or inline JSON")
     p.add_argument("--out", default=None, help="predictions file: index x y (metres)")
     p.add_argument("--tracks", default=None, help="tracks file: index track x y")
     p.add_argument("--events", default=None, help="every answer as a JSON line")
@@ -120,7 +122,9 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--depth onnx: no shipped ONNX depth model")
     runtime = Runtime(Settings(no_model=model is None), model=model)
     depth = runtime.resolve_depth(args.depth)
-    config = json.loads(args.config) if args.config else {}
+    from dchm.configfile import load_config_arg
+
+    config = load_config_arg(args.config)
     runtime.register(SceneState(scene_id=scene_id, calibration=cal, backgrounds=backgrounds,
                                 segmenter="background", depth=depth,  # type: ignore[arg-type]
                                 method="dchm", config=config))
@@ -130,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
                             policy=policy,
                             realtime=args.realtime if files else None, loop=args.loop,
                             max_frame_sets=args.max_frame_sets,
-                            tracker=json.loads(args.tracker) if args.tracker else {})
+                            tracker=load_config_arg(args.tracker, "--tracker"))
     manager = StreamManager(runtime, StreamSettings(max_streams=1))
     rows: list[str] = []
     track_rows: list[str] = []

@@ -59,7 +59,9 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="DCHM_", extra="ignore")
 
+    #: Address the service binds (``0.0.0.0`` in the image).
     host: str = "127.0.0.1"
+    #: TCP port.
     port: int = Field(8000, ge=0, le=65535)
     #: ONNX depth model; ``None`` = the shipped one in ``models/`` if any.
     model_path: Path | None = None
@@ -68,7 +70,9 @@ class Settings(BaseSettings):
     #: Depth provider for scenes that do not choose one; ``onnx`` falls back to
     #: ``cardboard`` when no model is loaded (``/health`` says so).
     depth_default: DepthKind = "onnx"
+    #: Segmenter for scenes that do not choose one.
     segmenter_default: Segmenter = "background"
+    #: Method (``dchm`` or the ``footpoint`` baseline) for scenes that do not choose one.
     method_default: Method = "dchm"
     #: Largest accepted request body, bytes (default 64 MiB); larger -> 413.
     max_request_bytes: int = Field(64 * 1024 * 1024, ge=1)
@@ -88,6 +92,7 @@ class Settings(BaseSettings):
     scene_store: Literal["memory"] = "memory"
     #: Most scenes kept; registering one more is refused with 409.
     max_scenes: int = Field(256, ge=1)
+    #: uvicorn log level (debug, info, warning, error).
     log_level: str = "info"
     #: The model folder: depth (and segmentation) models are loaded from here only, chosen
     #: by name (``<name>.onnx`` + card ``<name>.json``); default: the shipped ``models/``.

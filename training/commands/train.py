@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import shlex
 import sys
-from pathlib import Path
 from typing import Any
 
 HELP = ("train the depth network label-free (GS pseudo-depth -> filtering -> fine-tuning -> "
@@ -24,9 +22,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", required=True, metavar="DIR", help="dataset folder")
     p.add_argument("--out", required=True, metavar="MODEL.onnx",
                    help="output ONNX file (its model card MODEL.json is written beside it)")
-    p.add_argument("--config", default=None, metavar="FILE",
-                   help="JSON object of TrainConfig fields (nested sections as objects, e.g. "
-                        '{"frames": 8, "gs": {"iterations": 20}}); flags given override it')
+    p.add_argument("--config", default=None, metavar="FILE|JSON",
+                   help="TrainConfig fields: a .json / .yaml file or inline JSON (nested "
+                        'sections as objects, e.g. \'{"frames": 8, "gs": {"iterations": 20}}\'; '
+                        "`dchm config --training` prints them all); flags given override it")
     p.add_argument("--loops", type=int, default=3, help="training loops (paper: 3)")
     p.add_argument("--work", metavar="DIR", default=None,
                    help="checkpoints and logs (default MODEL.work/ beside --out)")
@@ -69,12 +68,9 @@ def build_config(args: argparse.Namespace) -> Any:
 
     cfg = TrainConfig()
     if args.config is not None:
-        path = Path(args.config)
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--config {path}: not JSON ({exc.msg}, line {exc.lineno})") from None
-        cfg = train_config_from_dict(data, where=f"--config {path}")
+        from dchm.configfile import load_config_arg
+
+        cfg = train_config_from_dict(load_config_arg(args.config), where=f"--config {args.config}")
     top: dict[str, Any] = {}
     for name, val in (("frames", args.frames), ("eval_frames", args.eval_frames),
                       ("seed", args.seed), ("backbone", args.backbone),

@@ -37,7 +37,7 @@ _DETECT_BODY: dict[str, Any] = {
                     "properties": {
                         "scene": {"type": "string", "description": "a registered scene id"},
                         "calibration": {"type": "string", "description":
-                                        "ad-hoc calibration JSON (DESIGN.md schema) instead "
+                                        "ad-hoc calibration JSON (docs/calibration.md schema) instead "
                                         "of a scene"},
                         "segmenter": {"type": "string", "enum": list(SEGMENTERS),
                                       "description": "ad-hoc calibration only"},

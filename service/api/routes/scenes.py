@@ -1,6 +1,6 @@
 """``PUT /scenes/{id}``, ``GET /scenes/{id}``, ``GET /scenes``, ``DELETE /scenes/{id}``.
 
-A scene is registered with a multipart body: a ``calibration`` JSON part (DESIGN.md
+A scene is registered with a multipart body: a ``calibration`` JSON part (docs/calibration.md
 schema), optional ``background_<camera>`` image parts (one per camera, or none), and
 optional fields ``segmenter`` (background | given | onnx), ``depth`` (onnx | cardboard |
 oracle), ``method`` (dchm | footpoint), ``depth_model`` (a model of the service's model
@@ -68,7 +68,7 @@ _PUT_BODY: dict[str, Any] = {
                     "required": ["calibration"],
                     "properties": {
                         "calibration": {"type": "string", "description":
-                                        "calibration JSON (DESIGN.md schema), field or file"},
+                                        "calibration JSON (docs/calibration.md schema), field or file"},
                         **_FIELDS,
                         "config": {"type": "string",
                                    "description": "JSON DetectorConfig overrides (an object "
@@ -86,8 +86,8 @@ _PUT_BODY: dict[str, Any] = {
                     "required": ["calibration"],
                     "additionalProperties": False,
                     "properties": {
-                        "calibration": {"type": "object", "description": "DESIGN.md "
-                                        "calibration schema"},
+                        "calibration": {"type": "object", "description": "calibration "
+                                        "JSON, the schema of docs/calibration.md"},
                         **_FIELDS,
                         "config": {"type": "object", "description": "DetectorConfig "
                                    "overrides: {section: {field: value}}"},

@@ -1,0 +1,4 @@
+"""placeholder"""
+HELP = "x"
+def add_arguments(p): pass
+def run(args): return 0
