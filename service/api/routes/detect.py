@@ -37,8 +37,8 @@ _DETECT_BODY: dict[str, Any] = {
                     "properties": {
                         "scene": {"type": "string", "description": "a registered scene id"},
                         "calibration": {"type": "string", "description":
-                                        "ad-hoc calibration JSON (docs/calibration.md schema) instead "
-                                        "of a scene"},
+                                        "ad-hoc calibration JSON (docs/calibration.md "
+                                        "schema) instead of a scene"},
                         "segmenter": {"type": "string", "enum": list(SEGMENTERS),
                                       "description": "ad-hoc calibration only"},
                         "depth": {"type": "string", "enum": list(DEPTHS),

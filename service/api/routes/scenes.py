@@ -68,7 +68,8 @@ _PUT_BODY: dict[str, Any] = {
                     "required": ["calibration"],
                     "properties": {
                         "calibration": {"type": "string", "description":
-                                        "calibration JSON (docs/calibration.md schema), field or file"},
+                                        "calibration JSON (docs/calibration.md schema), "
+                                        "field or file"},
                         **_FIELDS,
                         "config": {"type": "string",
                                    "description": "JSON DetectorConfig overrides (an object "
