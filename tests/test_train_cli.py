@@ -138,3 +138,54 @@ def test_network_depths_gate_a_network_that_pushes_people_back(scene):
         assert np.median(plain[name][on] / board[on]) > 1.2  # pushed back
         back += int(np.isclose(gated[name][on], board[on], rtol=1e-4).sum())
     assert back > 0  # switched masks carry the cardboard depth
+
+
+def test_default_work_folder_is_beside_the_model_folder(tmp_path, monkeypatch):
+    """``models/site.onnx`` trains in ``models.work/site/``: the folder a service serves
+    holds models only."""
+    from training.loop import default_work_dir
+
+    monkeypatch.chdir(tmp_path)
+    assert default_work_dir("models/site.onnx") == tmp_path / "models.work" / "site"
+    assert default_work_dir(tmp_path / "m" / "a.onnx") == tmp_path / "m.work" / "a"
+    assert default_work_dir("site.onnx") == tmp_path.parent / f"{tmp_path.name}.work" / "site"
+
+
+def test_partly_annotated_test_split_scores_the_annotated_frames(scene, tmp_path):
+    """A site annotated in part ("no annotation file number 2940" before): training scores
+    only the test frames that have annotations, and the work folder stays out of the model
+    folder."""
+    import shutil
+
+    from training.commands.train import add_arguments, build_config
+    from training.loop import train
+
+    site = tmp_path / "site"
+    shutil.copytree(scene, site)
+    (site / "annotations_positions" / "00002.json").unlink()
+    out = tmp_path / "models" / "part.onnx"
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    cfg = build_config(p.parse_args(["--dataset", str(site), "--out", str(out), *FAST]))
+    rep = train(site, out, cfg, loops=1, progress=False, test_frames=(1, 2))
+    card = json.loads(rep.card_path.read_text())
+    assert card["metrics"]["test_frames"] == 1          # frame 1; frame 2 has no annotation
+    assert [r[0] for r in card["metrics"]["per_loop"][0]["per_frame"]] == [1]
+    assert card["metrics"]["final"]["moda"] is not None
+    assert sorted(p.name for p in (tmp_path / "models").iterdir()) == ["part.json", "part.onnx"]
+    assert rep.work_dir == tmp_path / "models.work" / "part"
+    assert (rep.work_dir / "loop1.pt").is_file()
+
+
+def test_loop_line_leaves_out_figures_a_real_site_cannot_give():
+    from training.commands.train import loop_line
+
+    rec = {"loop": 1, "valid_fraction": 0.4, "frames": 4, "agreement_network": 0.8,
+           "agreement_cardboard": 0.7, "pseudo_absrel": None, "misalignment_m": None,
+           "moda": 81.5, "modp": 60.0, "loop_seconds": 3.0, "gs_seconds_per_frame": 0.5}
+    line = loop_line(rec)
+    assert "n/a" not in line and "AbsRel" not in line and "misalignment" not in line
+    assert "MODA 81.50" in line
+    assert "AbsRel 0.050" in loop_line({**rec, "pseudo_absrel": 0.05})

@@ -402,7 +402,14 @@ def _open_site(dataset_dir: str | Path, config: TrainConfig,
     ds = Dataset.open(dataset_dir, split=list(test_frames) if test_frames else None)
     calib = ds.calibration
     train_frames = pick_frames(ds.split("train"), config.frames)
-    test = pick_frames(ds.split("test"), config.eval_frames)
+    # Only annotated test frames are scored: a site annotated in part (every tenth frame,
+    # or a stretch) trains on all of its footage and is scored where it has labels.
+    annotated = set(ds.annotated_frames)
+    test_all = ds.split("test")
+    test = pick_frames([f for f in test_all if f in annotated], config.eval_frames)
+    if len(test) < len(test_all) and config.eval_frames == 0:
+        log.info("test split: %d of %d frames annotated; scoring those", len(test),
+                 len(test_all))
     if not train_frames:
         raise ValueError(f"dataset {dataset_dir}: no training frames")
     all_train = ds.split("train")
@@ -678,6 +685,14 @@ def _final_card(dataset_dir: str | Path, out_path: Path, site: _Site, config: Tr
     }
 
 
+def default_work_dir(out_path: str | Path) -> Path:
+    """``<model folder>/../<model folder name>.work/<model name>/``: beside the folder the
+    model is written to, so that the folder a service serves holds no checkpoints, and one
+    work folder per model (``models/site.onnx`` -> ``models.work/site/``)."""
+    folder = Path(out_path).absolute().parent
+    return folder.parent / f"{folder.name or 'models'}.work" / Path(out_path).stem
+
+
 def train(
     dataset_dir: str | Path,
     out_path: str | Path,
@@ -703,7 +718,8 @@ def train(
     loops: number of GS -> filter -> fine-tune -> compensation rounds (paper: 3).
     resume: continue from the last complete ``work/loop{k}.pt``.
     device: "cpu", "cuda[:N]" or None (CUDA when available).
-    work_dir: checkpoints and logs; default ``<out_path without suffix>.work/``.
+    work_dir: checkpoints and logs; default :func:`default_work_dir` (beside the model
+        folder, never inside it: the service's model folder holds models only).
     command: the command line recorded in the card.
     evaluate: compute the test-split metrics (MODA, misalignment) each loop.
     test_frames: optional inclusive ``(first, last)`` test-split override (else the
@@ -718,7 +734,7 @@ def train(
     if out_path.suffix != ".onnx":
         raise ValueError(f"--out {out_path}: must end in .onnx")
     dev = resolve_device(device)
-    work = Path(work_dir) if work_dir is not None else out_path.with_suffix(".work")
+    work = Path(work_dir) if work_dir is not None else default_work_dir(out_path)
     work.mkdir(parents=True, exist_ok=True)
     site = _open_site(dataset_dir, config, test_frames, progress)
     setup_seconds = time.perf_counter() - t_start

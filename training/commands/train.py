@@ -28,7 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "`dchm config --training` prints them all); flags given override it")
     p.add_argument("--loops", type=int, default=3, help="training loops (paper: 3)")
     p.add_argument("--work", metavar="DIR", default=None,
-                   help="checkpoints and logs (default MODEL.work/ beside --out)")
+                   help="checkpoints and logs (default: beside the model folder, "
+                        "models/site.onnx -> models.work/site/)")
     p.add_argument("--frames", type=int, default=None,
                    help="use at most N training-split frames, evenly spaced (0 = all; "
                         "default 16)")
@@ -124,8 +125,16 @@ def _fmt(v: Any, spec: str) -> str:
     return "n/a" if v is None else format(v, spec)
 
 
+def _known(r: dict[str, Any], key: str, label: str, spec: str, unit: str = "") -> str:
+    """``"  label value unit"``, or nothing where the site cannot give the figure (a real
+    site has no GT depth for AbsRel, no GT masks for the misalignment)."""
+    v = r.get(key)
+    return "" if v is None else f"  {label} {format(v, spec)}{unit}"
+
+
 def loop_line(r: dict[str, Any]) -> str:
-    """One loop's printed figures: label-free first, then the logged evaluation, then time."""
+    """One loop's printed figures: label-free first, then the logged evaluation, then time.
+    Figures the site cannot give (no GT depth, no GT masks, no annotations) are left out."""
     skipped = r.get("frames_skipped", 0)
     why = ", ".join(f"{k} {v}" for k, v in sorted(r.get("frames_skipped_by_reason",
                                                          {}).items()))
@@ -134,10 +143,10 @@ def loop_line(r: dict[str, Any]) -> str:
             f"{r.get('gaussians_final_per_frame', 0):.0f}  "
             f"skipped {skipped}/{r['frames']}{f' ({why})' if why else ''}  "
             f"agreement {_fmt(r.get('agreement_network'), '.3f')} "
-            f"(cardboard {_fmt(r.get('agreement_cardboard'), '.3f')})  "
-            f"AbsRel {_fmt(r.get('pseudo_absrel'), '.3f')}  "
-            f"misalignment {_fmt(r.get('misalignment_m'), '.3f')} m  "
-            f"MODA {_fmt(r.get('moda'), '.2f')}  MODP {_fmt(r.get('modp'), '.2f')}  "
+            f"(cardboard {_fmt(r.get('agreement_cardboard'), '.3f')})"
+            f"{_known(r, 'pseudo_absrel', 'AbsRel', '.3f')}"
+            f"{_known(r, 'misalignment_m', 'misalignment', '.3f', ' m')}"
+            f"{_known(r, 'moda', 'MODA', '.2f')}{_known(r, 'modp', 'MODP', '.2f')}  "
             f"(+{r.get('compensation_added', 0)} masks)\n"
             f"  time: {r['loop_seconds']:.1f} s = GS {r.get('pseudo_depth_seconds', 0):.1f} s "
             f"({r['gs_seconds_per_frame']:.2f} s/frame) + fine-tune "
