@@ -451,8 +451,11 @@ class OnnxDepth:
     to the view (bilinear) and kept where positive.
     """
 
-    def __init__(self, model_path: str | Path, config: DepthConfig | None = None) -> None:
+    def __init__(self, model_path: str | Path, config: DepthConfig | None = None, *,
+                 device: str | None = None) -> None:
         import onnxruntime as ort
+
+        from .onnxrt import providers
 
         path = Path(model_path)
         if not path.is_file():
@@ -462,7 +465,8 @@ class OnnxDepth:
         self.config = card_cardboard(self.card, config or DepthConfig())
         so = ort.SessionOptions()
         so.intra_op_num_threads = 2
-        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        # device: "cpu" | "cuda" (default: dchm.onnxrt.default_device(), DCHM_DEVICE)
+        self.session = ort.InferenceSession(str(path), so, providers=providers(device))
         names = [i.name for i in self.session.get_inputs()]
         self.input_name = "input" if "input" in names else names[0]
         outs = [o.name for o in self.session.get_outputs()]

@@ -148,9 +148,11 @@ class PersonBoxDetector:
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)
         so.inter_op_num_threads = 1
+        from .onnxrt import providers
+
+        where = providers()  # a device that cannot run is its own error, not "cannot load"
         try:
-            self.session = ort.InferenceSession(str(path), so,
-                                                providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(path), so, providers=where)
         except Exception as exc:  # onnxruntime raises its own types for corrupt files
             first = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else ""
             raise PersonBoxError(f"person-box model {path} cannot be loaded: "

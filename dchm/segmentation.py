@@ -617,7 +617,9 @@ class OnnxSegmenter:
             raise SegmentationError(f"segmentation model not found: {path}")
         so = ort.SessionOptions()
         so.intra_op_num_threads = 2
-        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        from .onnxrt import providers
+
+        self.session = ort.InferenceSession(str(path), so, providers=providers())
         inp = self.session.get_inputs()[0]
         self.input_name = inp.name
         shape = inp.shape

@@ -61,6 +61,10 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if runtime is None:
+            from dchm.onnxrt import set_default_device
+
+            set_default_device(settings.device)  # before the models load
         app.state.runtime = runtime or Runtime.start(settings)
         install_streams(app, app.state.runtime)
         yield

@@ -37,6 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(`dchm config` prints every setting)")
     p.add_argument("--model", default=None, help="ONNX depth model for --local (default: the "
                    "shipped one)")
+    p.add_argument("--device", choices=["cpu", "cuda"], default=None,
+                   help="where --local runs the ONNX models (default cpu, DCHM_DEVICE)")
     p.add_argument("--model-name", default=None,
                    help="register the scene with this depth model of the service's model "
                         "folder, by name (e.g. 'site' for models/site.onnx); default: the "
@@ -76,7 +78,11 @@ def run(args: argparse.Namespace) -> int:
                          max_frames=args.max_frames, progress=not args.no_progress,
                          model_name=args.model_name)
     if args.local:
+        from dchm.onnxrt import set_default_device
         from service.core.config import Settings, find_shipped_model
+
+        if args.device:
+            set_default_device(args.device)
         from service.runtime import load_model
 
         settings = Settings(no_model=True, model_dir=args.model_dir)

@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="default depth provider of scenes that choose none")
     p.add_argument("--segmenter", choices=SEGMENTERS, default=None,
                    help="default segmenter of scenes that choose none")
+    p.add_argument("--device", choices=["cpu", "cuda"], default=None,
+                   help="where the ONNX models run (default cpu, DCHM_DEVICE); cuda needs "
+                        "onnxruntime-gpu in place of onnxruntime")
 
 
 def settings_from_args(args: argparse.Namespace):  # -> Settings (import kept lazy)
@@ -39,7 +42,8 @@ def settings_from_args(args: argparse.Namespace):  # -> Settings (import kept la
     for arg, key in (("host", "host"), ("port", "port"), ("model", "model_path"),
                      ("model_dir", "model_dir"),
                      ("workers", "workers"), ("max_queue", "max_queue"),
-                     ("depth", "depth_default"), ("segmenter", "segmenter_default")):
+                     ("depth", "depth_default"), ("segmenter", "segmenter_default"),
+                     ("device", "device")):
         v = getattr(args, arg, None)
         if v is not None:
             over[key] = v
@@ -62,6 +66,9 @@ def run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         raise ValueError(f"bad settings: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}"
                          ) from None
+    from dchm.onnxrt import set_default_device
+
+    set_default_device(settings.device)  # cuda without onnxruntime-gpu: one line, exit 2
     # Load the model here, so that a bad model is one error line (exit 2), not a traceback
     # from inside uvicorn's lifespan.
     runtime = Runtime.start(settings)

@@ -122,6 +122,9 @@ class Settings(BaseSettings):
     #: Optional bearer token: when set, every route but ``/health`` needs
     #: ``Authorization: Bearer <token>`` (401 otherwise). Unset: no authentication.
     auth_token: SecretStr | None = None
+    #: Where the ONNX models run: ``cpu`` or ``cuda`` (needs ``onnxruntime-gpu`` in place
+    #: of ``onnxruntime``; refused at start-up otherwise).
+    device: Literal["cpu", "cuda"] = "cpu"
     #: One log line per request (method, path, status, bytes, ms; never the body).
     access_log: bool = True
 
