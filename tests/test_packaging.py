@@ -101,14 +101,18 @@ def _context(dockerfile: Path, dest: Path) -> Path:
 
 def _install_from(dockerfile: Path, tmp: Path) -> tuple[Path, dict[str, str]]:
     """Build the wheel from the copied files alone, install it (no dependencies: this venv
-    has them) into a folder of its own; returns (scripts folder, environment to run it)."""
+    has them) into a folder of its own; returns (that folder, environment to run it)."""
     import os
+    import re
 
     ctx = _context(dockerfile, tmp / "ctx")
     wheels = tmp / "wheels"
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
                         "--no-build-isolation", "-q", "-w", str(wheels), str(ctx)],
                        capture_output=True, text=True, cwd=tmp)
+    if r.returncode != 0 and re.search(r"BackendUnavailable|No module named 'setuptools'",
+                                       r.stderr):
+        pytest.skip(f"no setuptools build backend here: {r.stderr.strip()[-300:]}")
     assert r.returncode == 0, f"{dockerfile.name}: the wheel does not build from its " \
                               f"copied files:\n{r.stderr[-1500:]}"
     (wheel,) = wheels.glob("dchm-*.whl")

@@ -21,14 +21,21 @@ HELP = ("check: draw the ground area onto each camera's image (is the calibratio
 POST_HEIGHT = 1.7  # metres: a standing person, drawn at the area's corners
 
 
+def _action(sub, name: str, about: str, what: str, source: str, source_help: str
+            ) -> argparse.ArgumentParser:  # type: ignore[no-untyped-def]
+    """One action's parser: its one-line help, its description and its positional input."""
+    a = sub.add_parser(name, help=about, description=what)
+    a.add_argument(source.lower(), metavar=source, help=source_help)
+    return a
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    c = sub.add_parser("check", help="draw the ground area onto each camera's image",
-                       description="Project the calibrated ground area onto each camera's "
-                       "image and write one picture per camera (and all of them tiled).")
-    c.add_argument("calibration", metavar="CALIBRATION",
-                   help="calibration.json, a site folder holding one, or a folder of "
-                        "Wildtrack / MultiviewX XML calibrations")
+    c = _action(sub, "check", "draw the ground area onto each camera's image",
+                "Project the calibrated ground area onto each camera's image and write one "
+                "picture per camera (and all of them tiled).", "CALIBRATION",
+                "calibration.json, a site folder holding one, or a folder of Wildtrack / "
+                "MultiviewX XML calibrations")
     c.add_argument("--images", metavar="DIR", default=None,
                    help="one image per camera, named after it (C1.jpg, C2.png, ...), or a "
                         "site folder (Image_subsets/C<k>/...: the first frame is used); "
@@ -38,12 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--grid", type=float, default=1.0, metavar="METRES",
                    help="grid spacing on the ground (default 1 m; 0 = border only)")
     c.add_argument("--out", required=True, metavar="DIR", help="folder for the pictures")
-    v = sub.add_parser("convert", help="write calibration.json (metres) from native XML",
-                       description="Read a calibration (Wildtrack / MultiviewX XML folder, "
-                       "or JSON) and write it as calibration.json in metres.")
-    v.add_argument("source", metavar="SOURCE",
-                   help="a folder with intrinsic*/ and extrinsic/ (or calibrations/ holding "
-                        "them), or a calibration JSON")
+    v = _action(sub, "convert", "write calibration.json (metres) from native XML",
+                "Read a calibration (Wildtrack / MultiviewX XML folder, or JSON) and write "
+                "it as calibration.json in metres.", "SOURCE",
+                "a folder with intrinsic*/ and extrinsic/ (or calibrations/ holding them), "
+                "or a calibration JSON")
     v.add_argument("--out", required=True, metavar="calibration.json")
     v.add_argument("--units", choices=["m", "cm", "mm"], default=None,
                    help="units of the XML translations (default: cm for Wildtrack, else m)")
