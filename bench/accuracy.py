@@ -163,14 +163,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="also bench the same scene with shadows, exposure jitter, noise, JPEG")
     ap.add_argument("--groups", action="store_true",
                     help="also bench the same seed with people walking in dense groups")
-    ap.add_argument("--config", default=None, help="DetectorConfig JSON overrides")
+    ap.add_argument("--config", default=None, help="DetectorConfig overrides: a .json / "
+                    ".yaml file or inline JSON")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    config = DetectorConfig.from_dict(json.loads(Path(args.config).read_text())
-                                      if args.config else None)
+    from dchm.configfile import load_config_arg
+
+    config = DetectorConfig.from_dict(load_config_arg(args.config) or None)
     model = find_model(args.onnx)
     depths = [d for d in DEPTHS if d != "onnx" or model is not None]
     t0 = time.perf_counter()

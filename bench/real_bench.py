@@ -187,13 +187,13 @@ def interval_lines(records: dict[str, dict]) -> tuple[list[str], dict[str, list[
 
 
 def _load_config(arg: str | None) -> dict:
-    if not arg:
-        return {}
-    p = Path(arg)
-    cfg = json.loads(p.read_text() if p.is_file() else arg)
-    if not isinstance(cfg, dict):
-        raise SystemExit("real_bench: --config must be a JSON object (or a file holding one)")
-    return cfg
+    """``--config``: a .json / .yaml file or inline JSON, as every dchm command reads it."""
+    from dchm.configfile import load_config_arg
+
+    try:
+        return load_config_arg(arg)
+    except ValueError as exc:
+        raise SystemExit(f"real_bench: {exc}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
