@@ -93,3 +93,14 @@ def test_settings_doc_is_the_generated_one() -> None:
             for name in fields:
                 assert f"`{section}.{name}`" in text
     assert "DESIGN.md" not in text and "| `" in text
+
+
+def test_dchm_config_without_training_says_what_is_missing(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    """The service image carries no training/: one line, exit 2, not a traceback."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "training.config", None)
+    assert main(["config", "--training"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("dchm config: error: needs a part that is not installed")
+    assert main(["config"]) == 0  # the detector's settings need only the core

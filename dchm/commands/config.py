@@ -30,6 +30,14 @@ def _dump(obj: object) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except ImportError as exc:  # the service image has no training/, the core no pydantic
+        raise ValueError(f"needs a part that is not installed ({exc}); install the matching "
+                         "extra, e.g. pip install '.[service,training]'") from None
+
+
+def _run(args: argparse.Namespace) -> int:
     from dchm.configfile import load_config_arg
 
     if args.markdown:
