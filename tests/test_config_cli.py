@@ -104,3 +104,25 @@ def test_dchm_config_without_training_says_what_is_missing(monkeypatch, capsys) 
     err = capsys.readouterr().err.strip()
     assert err.startswith("dchm config: error: needs a part that is not installed")
     assert main(["config"]) == 0  # the detector's settings need only the core
+
+
+def test_run_takes_config_and_tracker_files(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    pytest.importorskip("fastapi")
+    from dchm.simulation import SceneConfig, write_scene, write_videos
+
+    site = tmp_path / "s"
+    write_scene(site, SceneConfig(cameras=2, people=2, frames=3, width=160, height=90,
+                                  seed=3))
+    try:
+        write_videos(site, fps=2.0)
+    except Exception as exc:  # OpenCV without an FFV1 writer
+        pytest.skip(f"no video writer here: {exc}")
+    (tmp_path / "c.yaml").write_text("fusion:\n  stride: 3\n")
+    (tmp_path / "t.json").write_text('{"gate_m": 1.0}')
+    args = ["run", "--dataset", str(site), "--video", f"C1={site / 'videos' / 'C1.mkv'}",
+            "--video", f"C2={site / 'videos' / 'C2.mkv'}", "--depth", "cardboard",
+            "--out", str(tmp_path / "p.txt"), "--max-frame-sets", "2"]
+    assert main([*args, "--config", str(tmp_path / "c.yaml"),
+                 "--tracker", str(tmp_path / "t.json")]) == 0, capsys.readouterr().err
+    assert main([*args, "--tracker", str(tmp_path / "none.json")]) == 2
+    assert "--tracker" in capsys.readouterr().err
