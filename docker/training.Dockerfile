@@ -28,7 +28,8 @@ COPY service ./service
 COPY training ./training
 COPY models ./models
 
-# torch is already the pinned CPU wheel, so this adds scikit-image, onnx and pyyaml only.
+# The core's dependencies and the training extra (scikit-image, onnx, pyyaml); torch is
+# already the pinned CPU wheel, so pip keeps it.
 RUN pip install '.[training]'
 
 CMD ["dchm", "train", "--help"]
