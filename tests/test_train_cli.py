@@ -189,3 +189,7 @@ def test_loop_line_leaves_out_figures_a_real_site_cannot_give():
     assert "n/a" not in line and "AbsRel" not in line and "misalignment" not in line
     assert "MODA 81.50" in line
     assert "AbsRel 0.050" in loop_line({**rec, "pseudo_absrel": 0.05})
+    from training.loop import _summary  # the log line says the same
+
+    logged = _summary(rec)
+    assert "n/a" not in logged and "AbsRel" not in logged and "MODA 81.50" in logged

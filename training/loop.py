@@ -868,9 +868,11 @@ def _summary(rec: Mapping[str, Any]) -> str:
             f"(cardboard {_fmt(rec.get('agreement_cardboard'), 3)}), "
             f"Gaussians/frame {rec.get('gaussians_initial_per_frame', 0):.0f}->"
             f"{rec.get('gaussians_final_per_frame', 0):.0f}, "
-            f"skipped {rec.get('frames_skipped', 0)}, AbsRel {_fmt(rec.get('pseudo_absrel'))}, "
-            f"misalignment {_fmt(rec.get('misalignment_m'))} m, MODA {_fmt(rec.get('moda'))}, "
-            f"+{rec.get('compensation_added', 0)} masks, {rec['loop_seconds']:.1f} s")
+            f"skipped {rec.get('frames_skipped', 0)}, "
+            + "".join(f"{label} {rec[key]:.2f}{unit}, " for key, label, unit in (
+                ("pseudo_absrel", "AbsRel", ""), ("misalignment_m", "misalignment", " m"),
+                ("moda", "MODA", "")) if rec.get(key) is not None)  # a real site has none
+            + f"+{rec.get('compensation_added', 0)} masks, {rec['loop_seconds']:.1f} s")
 
 
 def _jd(o: Any) -> Any:
