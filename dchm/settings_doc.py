@@ -101,10 +101,10 @@ def _sections(title: str, root: Any, intro: list[str]) -> list[str]:
     return out
 
 
-def _service_rows() -> list[str]:
-    from service.core.config import Settings
-
-    src = inspect.getsource(Settings).splitlines()
+def _env_rows(settings_cls: type, prefix: str) -> list[str]:
+    """Rows of a pydantic-settings class: descriptions from the ``#:`` comments above its
+    fields, else from its docstring entries."""
+    src = inspect.getsource(settings_cls).splitlines()
     notes: dict[str, str] = {}
     pending: list[str] = []
     for ln in src:
@@ -116,11 +116,12 @@ def _service_rows() -> list[str]:
         if m and pending:
             notes[m.group(1)] = " ".join(pending)
         pending = [] if not s.startswith("#") else pending
+    notes = {**field_docs(settings_cls), **notes}
     rows = ["| environment variable | default | meaning |", "| --- | --- | --- |"]
-    for name, info in Settings.model_fields.items():
+    for name, info in settings_cls.model_fields.items():  # type: ignore[attr-defined]
         d = info.default
         shown = "unset" if d is None else _value(d)
-        rows.append(f"| `DCHM_{name.upper()}` | {shown} | {_cell(notes.get(name, ''))} |")
+        rows.append(f"| `{prefix}{name.upper()}` | {shown} | {_cell(notes.get(name, ''))} |")
     return rows
 
 
@@ -157,7 +158,13 @@ def settings_markdown() -> str:
     out += _sections("Detector (`DetectorConfig`)", DetectorConfig(), [])
     out += _sections("Tracker (`TrackerConfig`)", TrackerConfig(), [])
     out += _sections("Training (`TrainConfig`)", TrainConfig(), [])
+    from service.core.config import Settings
+    from service.streams import StreamSettings
+
     out += ["## Service (environment variables)", "",
             "Each field of `service.core.config.Settings` is read from `DCHM_<FIELD>`.", "",
-            *_service_rows(), ""]
+            *_env_rows(Settings, "DCHM_"), "",
+            "### Streams", "",
+            "`service.streams.StreamSettings`, read from `DCHM_STREAM_<FIELD>`.", "",
+            *_env_rows(StreamSettings, "DCHM_STREAM_"), ""]
     return "\n".join(out).rstrip() + "\n"
