@@ -4,6 +4,7 @@ each camera, the native XML form written as calibration.json."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -81,3 +82,14 @@ def test_convert_native_xml_to_json(site: Path, tmp_path: Path) -> None:
         np.testing.assert_allclose(a.K, b.K)
         np.testing.assert_allclose(a.R, b.R, atol=1e-9)
         np.testing.assert_allclose(a.t, b.t, atol=1e-9)
+
+
+def test_check_on_real_footage(shared_data: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """terrace-dev's calibration fits its footage: every camera sees much of the area."""
+    site = shared_data / "terrace-dev"
+    if not site.is_dir():
+        pytest.skip(f"{site} not found")
+    assert main(["calibration", "check", str(site), "--out", str(tmp_path / "c")]) == 0
+    out = capsys.readouterr().out
+    seen = [int(m) for m in re.findall(r"sees (\d+) % of the area", out)]
+    assert len(seen) == 4 and min(seen) >= 40
