@@ -18,6 +18,8 @@ COMMANDS: dict[str, str] = {
     "simulate": "dchm.commands.simulate",
     "evaluate": "dchm.commands.evaluate",
     "background": "dchm.commands.background",
+    "config": "dchm.commands.config",
+    "calibration": "dchm.commands.calibration",
     "serve": "service.commands.serve",
     "replay": "service.commands.replay",
     "demo": "service.commands.demo",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from service.choices import DEPTHS, METHODS
@@ -34,9 +33,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "colour most frames agree on, a batch background over the whole split); "
                    "online = none, learned from the first replayed frame set on, as a live "
                    "scene does; auto (default) = dataset if present, else online")
-    p.add_argument("--config", default=None, help="DetectorConfig overrides, JSON")
+    p.add_argument("--config", default=None, metavar="FILE|JSON",
+                   help="DetectorConfig overrides: a .json / .yaml file or inline JSON "
+                        "(`dchm config` prints every setting)")
     p.add_argument("--model", default=None, help="ONNX depth model for --local (default: the "
                    "shipped one)")
+    p.add_argument("--device", choices=["cpu", "cuda"], default=None,
+                   help="where --local runs the ONNX models (default cpu, DCHM_DEVICE)")
     p.add_argument("--model-name", default=None,
                    help="register the scene with this depth model of the service's model "
                         "folder, by name (e.g. 'site' for models/site.onnx); default: the "
@@ -63,12 +66,11 @@ def run(args: argparse.Namespace) -> int:
         logging.getLogger("httpx").setLevel(logging.WARNING)
     from pathlib import Path
 
+    from dchm.configfile import load_config_arg
     from dchm.datasets import Dataset
     from service.replay import HttpBackend, LocalBackend, ReplayOptions, replay
 
-    config = json.loads(args.config) if args.config else {}
-    if not isinstance(config, dict):
-        raise ValueError("--config: expected a JSON object")
+    config = load_config_arg(args.config)
     ds = Dataset.open(args.dataset, annotation_offset=args.annotation_offset)
     opts = ReplayOptions(split=args.split, segmenter=args.segmenter, depth=args.depth,
                          method=args.method, background=args.background, scene_id=args.scene,
@@ -77,7 +79,11 @@ def run(args: argparse.Namespace) -> int:
                          max_frames=args.max_frames, progress=not args.no_progress,
                          model_name=args.model_name)
     if args.local:
+        from dchm.onnxrt import set_default_device
         from service.core.config import Settings, find_shipped_model
+
+        if args.device:
+            set_default_device(args.device)
         from service.runtime import load_model
 
         settings = Settings(no_model=True, model_dir=args.model_dir)

@@ -75,8 +75,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help="stop after SECONDS")
     p.add_argument("--depth", choices=["onnx", "cardboard"], default=None,
                    help="default: onnx with the shipped model, else cardboard")
-    p.add_argument("--config", default=None, help="DetectorConfig overrides, JSON")
-    p.add_argument("--tracker", default=None, help="TrackerConfig overrides, JSON")
+    p.add_argument("--config", default=None, metavar="FILE|JSON",
+                   help="DetectorConfig overrides: a .json / .yaml file or inline JSON")
+    p.add_argument("--tracker", default=None, metavar="FILE|JSON",
+                   help="TrackerConfig overrides: a .json / .yaml file or inline JSON")
     p.add_argument("--out", default=None, help="predictions file: frame x y (metres)")
     p.add_argument("--tracks", default=None, help="tracks file: frame track x y")
     p.add_argument("--tracks-mot", default=None, metavar="PATH",
@@ -242,7 +244,9 @@ def run(args: argparse.Namespace) -> int:
         {"host": serve[0], "port": serve[1]} if serve else {}))
     runtime = Runtime(settings, model=model)
     depth = runtime.resolve_depth(args.depth)
-    config = json.loads(args.config) if args.config else {}
+    from dchm.configfile import load_config_arg
+
+    config = load_config_arg(args.config)
     runtime.register(SceneState(scene_id=scene_id, calibration=cal, backgrounds=backgrounds,
                                 segmenter="background", depth=depth,  # type: ignore[arg-type]
                                 method="dchm", config=config))
@@ -252,7 +256,7 @@ def run(args: argparse.Namespace) -> int:
                             policy=policy,
                             realtime=realtime if files else None, loop=args.loop,
                             max_frame_sets=args.max_frame_sets,
-                            tracker=json.loads(args.tracker) if args.tracker else {})
+                            tracker=load_config_arg(args.tracker, "--tracker"))
     rows: list[tuple[float, float, float]] = []
     records: list[dict] = []
     state: dict = {"people": 0, "tracks": 0, "video_error": None}

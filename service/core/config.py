@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -64,7 +65,9 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="DCHM_", extra="ignore")
 
+    #: Address the service binds (``0.0.0.0`` in the image).
     host: str = "127.0.0.1"
+    #: TCP port.
     port: int = Field(8000, ge=0, le=65535)
     #: ONNX depth model; ``None`` = the shipped one in ``models/`` if any.
     model_path: Path | None = None
@@ -73,7 +76,9 @@ class Settings(BaseSettings):
     #: Depth provider for scenes that do not choose one; ``onnx`` falls back to
     #: ``cardboard`` when no model is loaded (``/health`` says so).
     depth_default: DepthKind = "onnx"
+    #: Segmenter for scenes that do not choose one.
     segmenter_default: Segmenter = "background"
+    #: Method (``dchm`` or the ``footpoint`` baseline) for scenes that do not choose one.
     method_default: Method = "dchm"
     #: Largest accepted request body, bytes (default 64 MiB); larger -> 413.
     max_request_bytes: int = Field(64 * 1024 * 1024, ge=1)
@@ -96,6 +101,7 @@ class Settings(BaseSettings):
     state_dir: str | None = None
     #: Most scenes kept; registering one more is refused with 409.
     max_scenes: int = Field(256, ge=1)
+    #: uvicorn log level (debug, info, warning, error).
     log_level: str = "info"
     #: The model folder: depth (and segmentation) models are loaded from here only, chosen
     #: by name (``<name>.onnx`` + card ``<name>.json``); default: the shipped ``models/``.
@@ -125,6 +131,9 @@ class Settings(BaseSettings):
     #: Optional bearer token: when set, every route but ``/health`` needs
     #: ``Authorization: Bearer <token>`` (401 otherwise). Unset: no authentication.
     auth_token: SecretStr | None = None
+    #: Where the ONNX models run: ``cpu`` or ``cuda`` (needs ``onnxruntime-gpu`` in place
+    #: of ``onnxruntime``; refused at start-up otherwise).
+    device: Literal["cpu", "cuda"] = "cpu"
     #: One log line per request (method, path, status, bytes, ms; never the body).
     access_log: bool = True
     #: Request bodies one client (IP address) may have being read at once; more -> 429.

@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import shlex
 import sys
-from pathlib import Path
 from typing import Any
 
 HELP = ("train the depth network label-free (GS pseudo-depth -> filtering -> fine-tuning -> "
@@ -24,12 +22,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", required=True, metavar="DIR", help="dataset folder")
     p.add_argument("--out", required=True, metavar="MODEL.onnx",
                    help="output ONNX file (its model card MODEL.json is written beside it)")
-    p.add_argument("--config", default=None, metavar="FILE",
-                   help="JSON object of TrainConfig fields (nested sections as objects, e.g. "
-                        '{"frames": 8, "gs": {"iterations": 20}}); flags given override it')
+    p.add_argument("--config", default=None, metavar="FILE|JSON",
+                   help="TrainConfig fields: a .json / .yaml file or inline JSON (nested "
+                        'sections as objects, e.g. \'{"frames": 8, "gs": {"iterations": 20}}\'; '
+                        "`dchm config --training` prints them all); flags given override it")
     p.add_argument("--loops", type=int, default=3, help="training loops (paper: 3)")
     p.add_argument("--work", metavar="DIR", default=None,
-                   help="checkpoints and logs (default MODEL.work/ beside --out)")
+                   help="checkpoints and logs (default: beside the model folder, "
+                        "models/site.onnx -> models.work/site/)")
     p.add_argument("--frames", type=int, default=None,
                    help="use at most N training-split frames, evenly spaced (0 = all; "
                         "default 16)")
@@ -69,12 +69,9 @@ def build_config(args: argparse.Namespace) -> Any:
 
     cfg = TrainConfig()
     if args.config is not None:
-        path = Path(args.config)
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--config {path}: not JSON ({exc.msg}, line {exc.lineno})") from None
-        cfg = train_config_from_dict(data, where=f"--config {path}")
+        from dchm.configfile import load_config_arg
+
+        cfg = train_config_from_dict(load_config_arg(args.config), where=f"--config {args.config}")
     top: dict[str, Any] = {}
     for name, val in (("frames", args.frames), ("eval_frames", args.eval_frames),
                       ("seed", args.seed), ("backbone", args.backbone),
@@ -128,8 +125,16 @@ def _fmt(v: Any, spec: str) -> str:
     return "n/a" if v is None else format(v, spec)
 
 
+def _known(r: dict[str, Any], key: str, label: str, spec: str, unit: str = "") -> str:
+    """``"  label value unit"``, or nothing where the site cannot give the figure (a real
+    site has no GT depth for AbsRel, no GT masks for the misalignment)."""
+    v = r.get(key)
+    return "" if v is None else f"  {label} {format(v, spec)}{unit}"
+
+
 def loop_line(r: dict[str, Any]) -> str:
-    """One loop's printed figures: label-free first, then the logged evaluation, then time."""
+    """One loop's printed figures: label-free first, then the logged evaluation, then time.
+    Figures the site cannot give (no GT depth, no GT masks, no annotations) are left out."""
     skipped = r.get("frames_skipped", 0)
     why = ", ".join(f"{k} {v}" for k, v in sorted(r.get("frames_skipped_by_reason",
                                                          {}).items()))
@@ -138,10 +143,10 @@ def loop_line(r: dict[str, Any]) -> str:
             f"{r.get('gaussians_final_per_frame', 0):.0f}  "
             f"skipped {skipped}/{r['frames']}{f' ({why})' if why else ''}  "
             f"agreement {_fmt(r.get('agreement_network'), '.3f')} "
-            f"(cardboard {_fmt(r.get('agreement_cardboard'), '.3f')})  "
-            f"AbsRel {_fmt(r.get('pseudo_absrel'), '.3f')}  "
-            f"misalignment {_fmt(r.get('misalignment_m'), '.3f')} m  "
-            f"MODA {_fmt(r.get('moda'), '.2f')}  MODP {_fmt(r.get('modp'), '.2f')}  "
+            f"(cardboard {_fmt(r.get('agreement_cardboard'), '.3f')})"
+            f"{_known(r, 'pseudo_absrel', 'AbsRel', '.3f')}"
+            f"{_known(r, 'misalignment_m', 'misalignment', '.3f', ' m')}"
+            f"{_known(r, 'moda', 'MODA', '.2f')}{_known(r, 'modp', 'MODP', '.2f')}  "
             f"(+{r.get('compensation_added', 0)} masks)\n"
             f"  time: {r['loop_seconds']:.1f} s = GS {r.get('pseudo_depth_seconds', 0):.1f} s "
             f"({r['gs_seconds_per_frame']:.2f} s/frame) + fine-tune "
