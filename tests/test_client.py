@@ -78,7 +78,8 @@ def test_unreachable_service_is_one_error() -> None:
         api.health()
 
 
-def test_events_come_as_dicts(api: Client) -> None:
+def test_events_come_as_dicts(api: Client, scene: Dataset) -> None:
+    api.put_scene("s", scene.calibration)   # events of an unknown scene are a 404
     ev = {"type": "frameset", "scene": "s", "frame_set": 7, "detections": [], "tracks": []}
     api.http.app.state.events.last["s"] = ev  # the newest answer goes out at once
     assert list(api.events("s", limit=1)) == [ev]
