@@ -139,8 +139,8 @@ def test_bench_tables_json_and_pictures(scene: Dataset, tmp_path: Path,
     # the detector's run-time defaults, nothing fixed by the bench
     assert rec["detector_config"] == DetectorConfig().to_dict() and rec["config_overrides"] == {}
     site = rec["sites"]["terrace-dev"]
-    assert list(site["all"]["rows"]) == ["footpoint", "cardboard", "shipped"]
-    assert list(site["test"]["rows"]) == ["cardboard", "shipped", "site"]
+    assert list(site["all"]["rows"]) == ["footpoint", "cardboard", "shipped", "cold"]
+    assert list(site["test"]["rows"]) == ["cardboard", "shipped", "cold", "site"]
     for sec, n in (("all", 4), ("test", 2)):
         for r in site[sec]["rows"].values():
             assert r["n_frames"] == n and len(r["per_frame"]) == n
@@ -165,6 +165,104 @@ def test_bench_tables_json_and_pictures(scene: Dataset, tmp_path: Path,
     assert "nowhere: skipped" in printed
     moda = test["rows"]["cardboard"]["moda"]
     assert f"| DCHM, cardboard depth | {moda:.1f} |" in printed
+    # the cold-start row: online background (nothing registered), the rest batch
+    assert {k: r["background"] for k, r in test["rows"].items()} == {
+        "cardboard": "dataset", "shipped": "dataset", "cold": "online", "site": "dataset"}
+    assert "| DCHM, shipped ONNX, cold start (online) |" in md
+    for sec, frames in (("all", [0, 1, 2, 3]), ("test", [2, 3])):
+        cold = site[sec]["cold_start"]
+        assert (cold["head"], cold["window"]) == (10, 30) and set(cold["rows"]) == {
+            "cold", "shipped"}
+        for k, r in cold["rows"].items():
+            rows = site[sec]["rows"][k]
+            assert r["frames"] == frames and len(r["per_frame_moda"]) == len(frames)
+            # fewer than 10 frame sets: both figures are the section's MODA
+            assert r["moda_first_10"] == pytest.approx(rows["moda"])
+            assert r["moda_first_30"] == pytest.approx(rows["moda"])
+            assert r["per_frame_moda"] == pytest.approx(
+                real_bench.per_frame_moda(rows["per_frame"]).tolist())
+        pic = out / f"cold_start_terrace-dev_{sec}.png"
+        assert cold["picture"] == pic.name and read_image(pic).shape[1] == 800
+        assert f"per-frame MODA picture: `{pic.name}`" in md
+        c, b = cold["rows"]["cold"], cold["rows"]["shipped"]
+        assert (f"- cold start (online background): first {len(frames)} frame sets MODA "
+                f"**{c['moda_first_10']:.1f}**, first {len(frames)} **{c['moda_first_30']:.1f}**"
+                f"; batch background `dataset`: first {len(frames)} frame sets MODA "
+                f"**{b['moda_first_10']:.1f}**") in md
+    # sections without a cold row have no cold-start record
+    assert rec["sites"]["nowhere"] == {"skipped": str(tmp_path / "no")}
+
+
+def test_per_frame_moda_and_the_first_frame_sets() -> None:
+    # [frame, TP, FP, FN, GT, 0, 0], frames out of order on purpose
+    rows = [[10, 3, 1, 1, 4, 0, 0],     # 1 - 2/4 = 50 %
+            [0, 4, 0, 0, 4, 0, 0],      # 100 %
+            [5, 0, 3, 2, 2, 0, 0],      # 1 - 5/2 = -150 %
+            [15, 0, 1, 0, 0, 0, 0]]     # no GT: undefined
+    m = real_bench.per_frame_moda(rows)
+    assert m[:3].tolist() == pytest.approx([50.0, 100.0, -150.0]) and np.isnan(m[3])
+    # in frame order: frames 0, 5 -> 1 - 5/6; 0, 5, 10 -> 1 - 7/10; all: 1 - 8/10
+    assert real_bench.moda_first(rows, 2) == pytest.approx(100 * (1 - 5 / 6))
+    assert real_bench.moda_first(rows, 3) == pytest.approx(30.0)
+    assert real_bench.moda_first(rows, 30) == pytest.approx(20.0)
+    assert np.isnan(real_bench.moda_first([[15, 0, 1, 0, 0, 0, 0]], 10))
+    recs = {"shipped": {"label": "batch", "background": "dataset", "per_frame": rows},
+            "cold": {"label": "cold", "background": "online", "per_frame": rows[:2]}}
+    s = real_bench.cold_start_summary(recs, head=2, window=3)
+    assert s["rows"]["shipped"]["frames"] == [0, 5, 10]
+    assert s["rows"]["shipped"]["per_frame_moda"] == pytest.approx([100.0, -150.0, 50.0])
+    assert s["rows"]["shipped"]["moda_first_2"] == pytest.approx(100 * (1 - 5 / 6))
+    assert s["rows"]["shipped"]["moda_first_3"] == pytest.approx(30.0)
+    assert s["rows"]["cold"]["frames"] == [0, 10]
+    assert s["rows"]["cold"]["moda_first_3"] == pytest.approx(100 * (1 - 2 / 8))
+    # NaN (no GT) is null in the JSON record
+    s = real_bench.cold_start_summary({"cold": {**recs["cold"], "per_frame": rows[3:]}})
+    assert s["rows"]["cold"]["per_frame_moda"] == [None]
+    assert s["rows"]["cold"]["moda_first_10"] is None
+    assert json.loads(json.dumps(s)) == s
+
+
+def test_cold_start_site_is_the_preset_written_once_with_shipped_and_cold(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from dchm.simulation import preset_config
+
+    root = tmp_path / "cold"
+    real_bench.ensure_preset_scene(root, "cold-start-tiny")
+    meta = json.loads((root / "scene.json").read_text())
+    assert meta["config"] == json.loads(json.dumps(preset_config("cold-start-tiny").to_dict()))
+    assert (root / "background").is_dir() and len(list((root / "videos").glob("*.mkv"))) == 4
+    stamp = (root / "scene.json").stat().st_mtime_ns
+    real_bench.ensure_preset_scene(root, "cold-start-tiny")   # cached: not rewritten
+    assert (root / "scene.json").stat().st_mtime_ns == stamp
+
+    calls: list[tuple[str, str, str]] = []
+
+    def fake_row(ds: Dataset, split: str, row: real_bench.Row, *a: object) -> dict:
+        calls.append((split, row.key, row.background))
+        pf = [[f, 6, 0, 0, 6, 0, 0] if row.background == "batch" else [f, 3, 0, 3, 6, 0, 0]
+              for f in ds.annotated_frames]
+        return {"label": row.label, "per_frame": pf, "wall_s": 0.0,
+                "background": "dataset" if row.background == "batch" else row.background,
+                "moda": 0.0, "modp": 0.0, "precision": 0.0, "recall": 0.0, "fp": 0, "fn": 0,
+                "fp_causes": dict.fromkeys(real_bench.FP_CAUSES, 0),
+                "fn_causes": dict.fromkeys(real_bench.FN_CAUSES, 0), "ms_detector": 0.0,
+                "n_frames": len(pf), "frames_replayed": len(pf), "worst_frames": []}
+
+    monkeypatch.setattr(real_bench, "run_row", fake_row)
+    out = tmp_path / "out"
+    assert real_bench.main(["--sites", f"cold-start={root}", "--cold-start-preset",
+                            "cold-start-tiny", "--out", str(out)]) == 0
+    assert (root / "scene.json").stat().st_mtime_ns == stamp
+    assert calls == [("all", "shipped", "batch"), ("all", "cold", "online")]
+    cold = json.loads((out / "real_bench.json").read_text())["sites"]["cold-start"]["all"]
+    rows = cold["cold_start"]["rows"]
+    assert rows["shipped"]["moda_first_10"] == 100.0 and rows["cold"]["moda_first_10"] == 50.0
+    assert rows["cold"]["frames"] == list(range(12))
+    assert (out / "cold_start_cold-start_all.png").is_file()
+    md = (out / "real_bench.md").read_text()
+    assert ("- cold start (online background): first 10 frame sets MODA **50.0**, first 12 "
+            "**50.0**; batch background `dataset`: first 10 frame sets MODA **100.0**, "
+            "first 12 **100.0**") in md
 
 
 def test_bench_refuses_a_site_model_without_its_card(tmp_path: Path) -> None:
@@ -184,7 +282,10 @@ def _shared(name: str) -> Path:
 
 def test_bench_default_sites_are_the_shared_real_data() -> None:
     sites = {s.name: s for s in real_bench.resolve_sites(
-        ["terrace-dev", "multiviewx", "synthetic"], Path("syn"))}
+        ["terrace-dev", "multiviewx", "synthetic", "cold-start"], Path("syn"), Path("cs"))}
+    assert sites["cold-start"].cold_start and sites["cold-start"].root == Path("cs")
+    assert real_bench.resolve_sites(["cold-start"], Path("syn"))[0].root == (
+        REPO / "out" / "scene-cold-start")
     assert sites["terrace-dev"].root == SHARED / "terrace-dev" and sites["terrace-dev"].test_section
     assert sites["multiviewx"].root == SHARED / "multiviewx-sample"
     assert sites["multiviewx"].annotation_offset == 1
