@@ -19,6 +19,9 @@ def _reset(monkeypatch):  # type: ignore[no-untyped-def]
 
 
 def test_cpu_by_default_and_from_the_environment(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # a service started earlier in this process may have set the process default
+    monkeypatch.setattr(onnxrt, "_default", None)
+    monkeypatch.delenv("DCHM_DEVICE", raising=False)
     assert onnxrt.default_device() == "cpu"
     assert onnxrt.providers() == ["CPUExecutionProvider"]
     monkeypatch.setenv("DCHM_DEVICE", "tpu")
