@@ -74,6 +74,14 @@ GROUPS = {"groups": True}
 _EXTRA_KEYS = (*REALISM, *GROUPS)
 
 
+def cached_scene_config(root: Path) -> dict:
+    """The generator config recorded in ``root/scene.json`` ({} when absent or unreadable)."""
+    try:
+        return json.loads((root / "scene.json").read_text()).get("config", {})
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
 def ensure_scene(root: Path, frames: int, seed: int, width: int, height: int,
                  extra: dict | None = None) -> Path:
     """Generate the bench scene unless ``root`` already holds one with these settings."""
@@ -83,10 +91,7 @@ def ensure_scene(root: Path, frames: int, seed: int, width: int, height: int,
                       seed=seed, **(extra or {}))
     meta = root / "scene.json"
     if meta.is_file():
-        try:
-            old = json.loads(meta.read_text()).get("config", {})
-        except json.JSONDecodeError:
-            old = {}
+        old = cached_scene_config(root)
         want = cfg.to_dict()
         if all(old.get(k) == want[k] for k in ("cameras", "people", "frames", "width",
                                                 "height", "seed", *_EXTRA_KEYS)):

@@ -81,7 +81,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from accuracy import _display_path, ensure_scene  # noqa: E402
+from accuracy import _display_path, cached_scene_config, ensure_scene  # noqa: E402
 from train_bench import _ci, paired_ci  # noqa: E402
 
 from dchm.config import DetectorConfig  # noqa: E402
@@ -165,10 +165,7 @@ def ensure_preset_scene(root: Path, preset: str = "cold-start", video: bool = Tr
     want = json.loads(json.dumps(cfg.to_dict()))
     meta = root / "scene.json"
     if meta.is_file():
-        try:
-            old = json.loads(meta.read_text()).get("config", {})
-        except json.JSONDecodeError:
-            old = {}
+        old = cached_scene_config(root)
         if old == want and (not video or (root / "videos").is_dir()):
             return root
     log.info("generating the %s scene in %s (seed %d, %d frames)", preset, root, cfg.seed,
