@@ -21,6 +21,7 @@ __all__ = [
     "cluster_by_id",
     "split_by_masks",
     "cluster_view_counts",
+    "cluster_view_masks",
     "dominant_masks",
     "cluster_masks",
     "expected_points",
@@ -246,6 +247,23 @@ def cluster_masks(clusters: Sequence[Cluster], point_views: np.ndarray,
         vals, n = np.unique(keys, axis=0, return_counts=True)
         out.append({(int(v), int(lab)) for (v, lab), k in zip(vals, n, strict=True)
                     if k >= min_points})
+    return out
+
+
+def cluster_view_masks(clusters: Sequence[Cluster], point_views: np.ndarray,
+                       point_labels: np.ndarray, min_points: int) -> list[dict[int, int]]:
+    """Per cluster, view -> the label of the mask that gave it the most points in that view
+    (views where no mask gave ``min_points`` points are left out; ties: the lower label)."""
+    out = []
+    for c in clusters:
+        best: dict[int, tuple[int, int]] = {}
+        keys = np.stack([point_views[c.members], point_labels[c.members]], axis=1)
+        if keys.size:
+            vals, n = np.unique(keys, axis=0, return_counts=True)
+            for (v, lab), k in zip(vals, n, strict=True):
+                if k >= min_points and k > best.get(int(v), (-1, 0))[1]:
+                    best[int(v)] = (int(lab), int(k))
+        out.append({v: lab for v, (lab, _) in best.items()})
     return out
 
 

@@ -39,6 +39,7 @@ from .clustering import (
     cluster_confidence,
     cluster_masks,
     cluster_view_counts,
+    cluster_view_masks,
     crop_to_area,
     dominant_masks,
     ground_nms,
@@ -101,12 +102,15 @@ class FrameSetError(ValueError):
 @dataclass
 class Detection:
     """One person on the ground: position (metres), confidence, and the cameras whose
-    masks contributed."""
+    masks contributed. masks: camera name -> the label (in :attr:`DetectionResult.masks`)
+    of the mask that gave this detection the most points in that camera (empty for the
+    foot-point method); not part of :meth:`to_dict`."""
 
     x: float
     y: float
     confidence: float
     views: list[str] = field(default_factory=list)
+    masks: dict[str, int] = field(default_factory=dict, compare=False)
 
     def to_dict(self) -> dict[str, object]:
         return {"x": self.x, "y": self.y, "confidence": self.confidence, "views": self.views}
@@ -648,10 +652,12 @@ class Detector:
                 kept_masks |= keys
         names = self.names
         dets = []
-        for i in keep:
+        owners = cluster_view_masks([clusters[i] for i in keep], g.view, g.label,
+                                    cc.min_samples)
+        for i, own in zip(keep, owners, strict=True):
             views = [names[v] for v in np.nonzero(counts[i] >= cc.min_samples)[0]]
             dets.append(Detection(float(centres[i, 0]), float(centres[i, 1]), float(conf[i]),
-                                  views))
+                                  views, {names[v]: lab for v, lab in sorted(own.items())}))
         return dets
 
     def _boxed_singles(self, clusters: list[Cluster], centres: np.ndarray, g: Gaussians,
