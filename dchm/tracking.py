@@ -15,6 +15,15 @@ the named fields of :class:`TrackerConfig`:
   its predicted position (``bridged=True``), so a person the detector loses for a moment
   keeps being shown (and counted) where they must be.
 
+Appearance (optional, off by default: the tracker then behaves exactly as without it):
+``update`` may take a descriptor per detection (:mod:`dchm.appearance`, from the detector's
+masks). Each track keeps a running mean of its descriptors (``appearance_alpha``). With
+``appearance_weight > 0`` the assignment cost of a gated pair is ``distance_m + weight *
+appearance_distance`` (the distance in ``[0, 1]``; the gate stays on the position alone).
+With ``reid_s > 0`` a dropped confirmed track waits ``reid_s`` seconds in a *lost pool*;
+a detection no live track takes comes back with its id when its appearance distance is at
+most ``reid_max_distance`` and reaching it needs no more than ``max_speed``.
+
 Quick use::
 
     tracker = Tracker(TrackerConfig(gate_m=1.0))
@@ -55,6 +64,12 @@ class TrackerConfig:
     init_speed_std: velocity uncertainty of a new track, m/s.
     max_speed: speeds above this are clipped (a bad match must not fling a track), m/s.
     default_dt: seconds between frame sets when ``update`` gets no time.
+    appearance_weight: metres of cost per unit of appearance distance (0..1) in the
+        assignment; 0 = position only (today's tracker).
+    appearance_alpha: weight of the newest descriptor in a track's running mean (0..1].
+    appearance_bands: height bands of the descriptors (:func:`dchm.appearance.descriptor`).
+    reid_s: seconds a dropped confirmed track stays in the lost pool (0 = no re-id).
+    reid_max_distance: largest appearance distance at which a lost track takes a detection.
 
     The defaults were chosen on two synthetic sites (seeds 20261217 and 20261218, 4
     cameras, 12 people, 40 frame sets 0.5 s apart, the detector's defaults) among gate
@@ -72,6 +87,11 @@ class TrackerConfig:
     init_speed_std: float = 1.0
     max_speed: float = 4.0
     default_dt: float = 0.5
+    appearance_weight: float = 0.0
+    appearance_alpha: float = 0.2
+    appearance_bands: int = 3
+    reid_s: float = 0.0
+    reid_max_distance: float = 0.3
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "accel_std", "meas_std", "init_speed_std", "max_speed",
@@ -83,6 +103,17 @@ class TrackerConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {v!r}")
+        for name in ("appearance_weight", "reid_s", "reid_max_distance"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"TrackerConfig.{name} must be a number >= 0, got {v!r}")
+        if not (isinstance(self.appearance_alpha, (int, float))
+                and 0 < self.appearance_alpha <= 1):
+            raise ValueError("TrackerConfig.appearance_alpha must be in (0, 1], got "
+                             f"{self.appearance_alpha!r}")
+        if not (isinstance(self.appearance_bands, int) and self.appearance_bands >= 1):
+            raise ValueError("TrackerConfig.appearance_bands must be an integer >= 1, got "
+                             f"{self.appearance_bands!r}")
         if not (isinstance(self.bridge, int) and 0 <= self.bridge):
             raise ValueError(f"TrackerConfig.bridge must be an integer >= 0, got "
                              f"{self.bridge!r}")
@@ -108,7 +139,9 @@ class Track:
     id: the track id (from 1, never reused by one tracker). state: (4,) ``x, y, vx, vy``
     (metres, m/s); cov: (4, 4) its covariance. hits: detections assigned so far;
     streak: hits in a row; missed: frame sets in a row without one; confirmed: born
-    (``streak`` reached ``min_hits`` once). age: frame sets since birth.
+    (``streak`` reached ``min_hits`` once). age: frame sets since birth. appearance: the
+    running mean of its detections' descriptors, or ``None``. last_seen: time of its last
+    detection (s); lost_at: when it was dropped into the lost pool (s), else ``None``.
     """
 
     id: int
@@ -119,6 +152,9 @@ class Track:
     missed: int = 0
     confirmed: bool = False
     age: int = 1
+    appearance: np.ndarray | None = None
+    last_seen: float = 0.0
+    lost_at: float | None = None
 
     @property
     def position(self) -> tuple[float, float]:
@@ -197,6 +233,8 @@ class Tracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config or TrackerConfig()
         self.tracks: list[Track] = []
+        #: dropped confirmed tracks that may still come back (``reid_s``)
+        self.lost: list[Track] = []
         self.frame_sets = 0
         self._next_id = 1
         self._t: float | None = None
@@ -204,6 +242,7 @@ class Tracker:
     def reset(self) -> None:
         """Forget every track (ids keep counting up)."""
         self.tracks = []
+        self.lost = []
         self._t = None
 
     # -- the motion model --------------------------------------------------------------
@@ -243,12 +282,71 @@ class Tracker:
         return tr
 
     # -- one frame set -----------------------------------------------------------------
-    def update(self, positions: np.ndarray, t: float | None = None) -> TrackUpdate:
+    def _remember(self, tr: Track, desc: np.ndarray | None) -> None:
+        """Fold one descriptor into the track's running mean, band by band."""
+        if desc is None or not desc.any():
+            return
+        if tr.appearance is None:
+            tr.appearance = desc.astype(np.float32).copy()
+            return
+        nb = self.config.appearance_bands
+        old = tr.appearance.reshape(nb, -1)
+        new = desc.reshape(nb, -1)
+        a = self.config.appearance_alpha
+        has_old = old.sum(axis=1, keepdims=True) > 0
+        has_new = new.sum(axis=1, keepdims=True) > 0
+        mixed = np.where(has_old & has_new, (1 - a) * old + a * new,
+                         np.where(has_new, new, old))
+        tr.appearance = mixed.astype(np.float32).reshape(-1)
+
+    def _appearance_cost(self, tracks: list[Track], desc: np.ndarray) -> np.ndarray:
+        """(T, N) appearance distances, :data:`dchm.appearance.MISSING` where unknown."""
+        from .appearance import MISSING, distance_matrix
+
+        out = np.full((len(tracks), len(desc)), MISSING)
+        have = [i for i, tr in enumerate(tracks) if tr.appearance is not None]
+        if have and len(desc):
+            mem = np.stack([tracks[i].appearance for i in have])  # type: ignore[misc]
+            out[have] = distance_matrix(mem, desc, self.config.appearance_bands)
+        return out
+
+    def _revive(self, z: np.ndarray, desc: np.ndarray, todo: np.ndarray,
+                t: float) -> dict[int, Track]:
+        """Detections ``todo`` (indices) that lost tracks take back: detection -> track."""
+        c = self.config
+        if not self.lost or todo.size == 0:
+            return {}
+        app = self._appearance_cost(self.lost, desc[todo])
+        last = np.array([tr.state[:2] for tr in self.lost]).reshape(-1, 2)
+        dist = np.linalg.norm(last[:, None, :] - z[todo][None, :, :], axis=2)
+        elapsed = np.array([max(t - tr.last_seen, 1e-6) for tr in self.lost])
+        ok = (app <= c.reid_max_distance) & (dist <= c.max_speed * elapsed[:, None] + c.gate_m)
+        rows, cols = assign(np.where(ok, app, np.inf), c.reid_max_distance)
+        out: dict[int, Track] = {}
+        for r, k in zip(rows, cols, strict=True):
+            tr = self.lost[r]
+            zk = z[todo[k]]
+            tr.state = np.array([zk[0], zk[1], 0.0, 0.0])
+            tr.cov = np.diag([c.meas_std ** 2, c.meas_std ** 2,
+                              c.init_speed_std ** 2, c.init_speed_std ** 2])
+            tr.missed, tr.streak, tr.lost_at = 0, 1, None
+            tr.hits += 1
+            tr.last_seen = t
+            self._remember(tr, desc[todo[k]])
+            out[int(todo[k])] = tr
+        taken = set(map(id, out.values()))
+        self.lost = [tr for tr in self.lost if id(tr) not in taken]
+        return out
+
+    def update(self, positions: np.ndarray, t: float | None = None,
+               descriptors: np.ndarray | None = None) -> TrackUpdate:
         """Advance to time ``t`` (seconds) and take this frame set's detections.
 
         positions: (N, 2) ground positions, metres (N may be 0). t: the frame set's time;
         ``None`` = ``default_dt`` after the previous one. A time that goes backwards (a
-        restarted stream) resets the tracker.
+        restarted stream) resets the tracker. descriptors: optional (N, D) appearance
+        descriptors (:func:`dchm.appearance.descriptors_for`; an all-zero row = unknown);
+        used only with ``appearance_weight > 0`` or ``reid_s > 0``.
 
         Returns a :class:`TrackUpdate`: per detection its confirmed track id (or -1), and
         the confirmed tracks reported for this frame set.
@@ -265,14 +363,26 @@ class Tracker:
         self.frame_sets += 1
         if self.tracks:
             self._predict(dt)
+        desc = None
+        if descriptors is not None and (c.appearance_weight > 0 or c.reid_s > 0):
+            desc = np.asarray(descriptors, np.float32)
+            desc = desc.reshape(len(z), desc.shape[-1] if desc.ndim > 1 else -1)
         pred = np.array([tr.state[:2] for tr in self.tracks]).reshape(-1, 2)
         cost = np.linalg.norm(pred[:, None, :] - z[None, :, :], axis=2)
-        rows, cols = assign(cost, c.gate_m)
+        if desc is not None and c.appearance_weight > 0:
+            app = self._appearance_cost(self.tracks, desc)
+            cost = np.where(cost <= c.gate_m, cost + c.appearance_weight * app, np.inf)
+            rows, cols = assign(cost, c.gate_m + c.appearance_weight)
+        else:
+            rows, cols = assign(cost, c.gate_m)
         det_track = np.full(len(z), -1, np.int64)
         matched_tracks = set(rows.tolist())
         for r, k in zip(rows, cols, strict=True):
             tr = self.tracks[r]
             self._correct(tr, z[k])
+            tr.last_seen = t
+            if desc is not None:
+                self._remember(tr, desc[k])
             tr.hits += 1
             tr.streak += 1
             tr.missed = 0
@@ -290,10 +400,27 @@ class Tracker:
             tr.age += 1
             if tr.confirmed and tr.missed < c.max_missed:
                 survivors.append(tr)
+            elif tr.confirmed and c.reid_s > 0 and tr.appearance is not None:
+                tr.lost_at = t
+                self.lost.append(tr)
+        self.lost = [tr for tr in self.lost if tr.lost_at is not None
+                     and t - tr.lost_at <= c.reid_s]
+        for tr in self.lost:
+            if tr.lost_at != t:
+                tr.age += 1
         index_of = {id(tr): i for i, tr in enumerate(self.tracks)}
+        todo = np.flatnonzero(det_track < 0)
+        revived = (self._revive(z, desc, todo, t) if desc is not None and c.reid_s > 0
+                   else {})
         new_tracks = []
-        for k in np.flatnonzero(det_track < 0):
+        for k in todo:
+            if int(k) in revived:
+                new_tracks.append((k, revived[int(k)]))
+                continue
             tr = self._new_track(z[k])
+            tr.last_seen = t
+            if desc is not None:
+                self._remember(tr, desc[k])
             new_tracks.append((k, tr))
         ids = np.full(len(z), -1, np.int64)
         reported: list[TrackedPoint] = []
@@ -308,7 +435,7 @@ class Tracker:
         for k, tr in new_tracks:
             if tr.confirmed:
                 ids[k] = tr.id
-                reported.append(TrackedPoint(tr.id, *tr.position, 0.0, 0.0, int(k), False))
+                reported.append(TrackedPoint(tr.id, *tr.position, *tr.velocity, int(k), False))
         for tr in survivors:
             if index_of[id(tr)] not in matched_tracks and tr.confirmed and \
                     tr.missed <= c.bridge:
@@ -319,10 +446,16 @@ class Tracker:
 
 
 def track_sequence(frames: list[np.ndarray], times: list[float] | None = None,
-                   config: TrackerConfig | None = None) -> list[TrackUpdate]:
-    """Track a whole sequence: ``frames[i]`` (N_i, 2) metres at ``times[i]`` seconds."""
+                   config: TrackerConfig | None = None,
+                   descriptors: list[np.ndarray] | None = None) -> list[TrackUpdate]:
+    """Track a whole sequence: ``frames[i]`` (N_i, 2) metres at ``times[i]`` seconds, with
+    ``descriptors[i]`` (N_i, D) appearance descriptors when given."""
     tracker = Tracker(config)
     ts: list[float | None] = list(times) if times is not None else [None] * len(frames)
     if len(ts) != len(frames):
         raise ValueError(f"track_sequence: {len(frames)} frames but {len(ts)} times")
-    return [tracker.update(p, t) for p, t in zip(frames, ts, strict=True)]
+    ds: list[np.ndarray | None] = (list(descriptors) if descriptors is not None
+                                   else [None] * len(frames))
+    if len(ds) != len(frames):
+        raise ValueError(f"track_sequence: {len(frames)} frames but {len(ds)} descriptors")
+    return [tracker.update(p, t, d) for p, t, d in zip(frames, ts, ds, strict=True)]

@@ -118,3 +118,103 @@ def test_motmetrics_scores_a_clean_sequence_perfectly():
     assert s["mota"].iloc[0] == pytest.approx(1.0)
     assert s["idf1"].iloc[0] == pytest.approx(1.0)
     assert s["num_switches"].iloc[0] == 0
+
+
+# -- appearance and re-identification ------------------------------------------------------
+
+D = 3 * 64  # descriptors of 3 bands x 8 x 8 hue/saturation cells
+
+
+def _colour(cell: int, rng: np.random.Generator, n: int = 1) -> np.ndarray:
+    """(n, D) descriptors of one colour (``cell`` in every band) with a little noise."""
+    d = np.zeros((n, 3, 64), np.float32)
+    d[:, :, cell] = 1.0
+    d += rng.uniform(0, 0.05, d.shape).astype(np.float32) * (rng.random(d.shape) < 0.05)
+    return (d / d.sum(axis=2, keepdims=True)).reshape(n, D)
+
+
+def _meet_and_pause(seed: int) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Two people (red and blue) walk towards each other at 1.2 m/s, pause 2 s side by side
+    0.3 m apart, then walk on through each other; 0.1 m noise, shuffled order. Returns the
+    frames, the descriptors and each frame's order (detection k is person order[k])."""
+    rng = np.random.default_rng(seed)
+    pa, pb, frames, descs, orders = -5.0, 5.0, [], [], []
+    for i in range(20):
+        v = 0.0 if 8 <= i < 12 else 1.2
+        pa, pb = pa + 0.5 * v, pb - 0.5 * v
+        p = np.array([[pa, 0.0], [pb, 0.3]]) + rng.normal(0, 0.1, (2, 2))
+        d = np.concatenate([_colour(0, rng), _colour(5, rng)])
+        o = rng.permutation(2)
+        frames.append(p[o])
+        descs.append(d[o])
+        orders.append(o)
+    return frames, descs, orders
+
+
+def _swapped(cfg: TrackerConfig, seed: int) -> bool:
+    frames, descs, orders = _meet_and_pause(seed)
+    ups = track_sequence(frames, [0.5 * i for i in range(20)], cfg, descs)
+    ids = np.array([u.ids[np.argsort(o)] for u, o in zip(ups, orders, strict=True)])
+    return not (ids[1:] == ids[1]).all()
+
+
+def test_appearance_keeps_people_who_meet_and_pause_apart():
+    seeds = range(10)
+    # position alone: the pause kills the velocity, the tracks bounce back (they swap)
+    assert sum(_swapped(TrackerConfig(), s) for s in seeds) >= 8
+    assert not any(_swapped(TrackerConfig(appearance_weight=2.0), s) for s in seeds)
+
+
+def test_defaults_ignore_descriptors_and_reproduce_the_position_tracker():
+    rng = np.random.default_rng(3)
+    frames, descs = [], []
+    for _ in range(40):  # people coming and going, clutter, misses
+        n = int(rng.integers(0, 9))
+        frames.append(rng.uniform(0, 6, (n, 2)))
+        descs.append(rng.random((n, D)).astype(np.float32))
+    times = [0.5 * i for i in range(40)]
+    base = track_sequence(frames, times)
+    for cfg, d in ((TrackerConfig(), descs),
+                   (TrackerConfig(appearance_weight=0.0, reid_s=0.0), descs),
+                   (TrackerConfig(appearance_weight=1.0), None)):  # no descriptors given
+        got = track_sequence(frames, times, cfg, d)
+        for a, b in zip(base, got, strict=True):
+            assert np.array_equal(a.ids, b.ids) and a.tracks == b.tracks
+
+
+def _lost_and_back(gap: int, back_colour: int, reid_s: float = 2.0):
+    """One red person walking at 1 m/s, missed for ``gap`` frame sets (0.5 s apart), then a
+    person of ``back_colour`` where they must be. Returns (first id, id when back, tracker)."""
+    rng = np.random.default_rng(1)
+    tr = Tracker(TrackerConfig(min_hits=1, max_missed=2, bridge=0, reid_s=reid_s,
+                               reid_max_distance=0.3))
+    first = None
+    for i in range(6):
+        first = tr.update(np.array([[0.5 * i, 1.0]]), 0.5 * i, _colour(0, rng)).ids[0]
+    for i in range(6, 6 + gap):
+        tr.update(np.zeros((0, 2)), 0.5 * i, np.zeros((0, D)))
+    i = 6 + gap
+    back = tr.update(np.array([[0.5 * i, 1.0]]), 0.5 * i, _colour(back_colour, rng)).ids[0]
+    return first, back, tr
+
+
+def test_a_lost_track_comes_back_with_its_id_within_reid_s_and_not_after():
+    # dropped at its 2nd miss (t = 3.5 s); back at t = 3.0 + 0.5 * gap
+    first, back, tr = _lost_and_back(gap=4, back_colour=0)  # 1.5 s after the drop
+    assert back == first and tr.lost == []
+    assert [p.id for p in tr.update(np.array([[5.5, 1.0]]), 5.5).tracks] == [first]
+    first, back, _ = _lost_and_back(gap=7, back_colour=0)  # 3.0 s after: too late
+    assert back > first
+    first, back, _ = _lost_and_back(gap=4, back_colour=5)  # someone else
+    assert back > first
+    first, back, _ = _lost_and_back(gap=4, back_colour=0, reid_s=0.0)  # re-id off
+    assert back > first
+
+
+def test_reid_refuses_a_comeback_faster_than_max_speed():
+    rng = np.random.default_rng(2)
+    tr = Tracker(TrackerConfig(min_hits=1, max_missed=1, bridge=0, reid_s=5.0, max_speed=2.0))
+    a = tr.update(np.array([[0.0, 0.0]]), 0.0, _colour(0, rng)).ids[0]
+    tr.update(np.zeros((0, 2)), 0.5, np.zeros((0, D)))  # dropped
+    far = tr.update(np.array([[9.0, 0.0]]), 1.0, _colour(0, rng)).ids[0]  # 9 m in 1 s
+    assert far != a
