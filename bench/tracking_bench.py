@@ -3,6 +3,8 @@
     python bench/tracking_bench.py [--frames 40] [--people 12] [--seed 20261215]
                                    [--terrace ../shared/data/terrace-dev] [--terrace-frames N]
                                    [--threshold 1.0] [--skip-synthetic] [--skip-terrace]
+                                   [--appearance-weight 1.0] [--reid-s 5.0]
+                                   [--reid-max-distance 0.3] [--no-appearance]
 
 Two sites, each run through the detector with its defaults (the service's replay path,
 ``service.replay.LocalBackend``, the shipped ONNX model when there is one, background
@@ -21,6 +23,11 @@ then :class:`dchm.tracking.Tracker` with its default :class:`~dchm.tracking.Trac
 
 Rows per site: the tracker on the detector's output (bridging on, the default, and off),
 and the tracker on the ground-truth positions (the tracker alone, no detector errors).
+With appearance (unless ``--no-appearance``), two more rows: the tracker on the detections
+with :mod:`dchm.appearance` descriptors of the detector's own masks (the colours of each
+detection's mask pixels in the views that gave it) in the assignment
+(``--appearance-weight``), and that plus the lost-track pool (``--reid-s``,
+``--reid-max-distance``). ms/set: the tracker's time per frame set (descriptors excluded).
 A hypothesis matches a person within ``--threshold`` metres (default 1.0 m, the usual
 ground-plane tracking threshold; MOD detection metrics use 0.5 m, also printed).
 """
@@ -32,6 +39,7 @@ import logging
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -64,23 +72,63 @@ def mot_summary(ds: Dataset, frames: list[int], ups: list[TrackUpdate],
     return {k: float(s[k].iloc[0]) for k in METRICS}
 
 
-def detect_frames(ds: Dataset, frames: list[int], scene_id: str) -> tuple[list[np.ndarray],
-                                                                          float]:
-    """The detector's defaults through the replay path; per frame (N, 2) positions."""
+def _describing_backend(model: object) -> object:
+    """A :class:`service.replay.LocalBackend` that also keeps, per frame, the appearance
+    descriptors (:func:`dchm.appearance.descriptors_for`) of its detections, in their order,
+    from the masks the detector segmented: ``backend.descriptors[frame]`` (N, D)."""
+    from dchm.appearance import descriptors_for
+    from service.detection import detect_parts
+    from service.forms import Parts
+    from service.replay import LocalBackend, frame_files
+
+    class Describing(LocalBackend):
+        def __init__(self, model: object) -> None:
+            super().__init__(model)
+            self.descriptors: dict[int, np.ndarray] = {}
+            self.describe_s = 0.0
+
+        def detect(self, scene_id, ds, frame, options):  # type: ignore[no-untyped-def]
+            self.last_masks = None
+            t0 = time.perf_counter()
+            parts = Parts(fields={"scene": scene_id, "frame_set": str(frame)},
+                          files={n: d for n, (_, d, _) in frame_files(ds, frame, options)})
+            res = detect_parts(self.runtime, parts)
+            total = (time.perf_counter() - t0) * 1000.0
+            self.last_masks = dict(res.masks) or None
+            t1 = time.perf_counter()
+            self.descriptors[frame] = descriptors_for(res.detections, res.masks,
+                                                      ds.load_frame(frame).images)
+            self.describe_s += time.perf_counter() - t1
+            return [d.to_dict() for d in res.detections], {**res.timings_ms, "total": total}
+
+    return Describing(model)
+
+
+def detect_frames(ds: Dataset, frames: list[int], scene_id: str,
+                  descriptors: list[np.ndarray] | None = None
+                  ) -> tuple[list[np.ndarray], float]:
+    """The detector's defaults through the replay path; per frame (N, 2) positions.
+    ``descriptors``, when given, receives per frame the (N, D) appearance descriptors."""
     from service.core.config import find_shipped_model
     from service.replay import LocalBackend, ReplayOptions, batch_background, replay
     from service.runtime import load_model
 
     path = find_shipped_model()
     model = load_model(path) if path is not None else None
+    backend = _describing_backend(model) if descriptors is not None else LocalBackend(model)
     everything = ds.split("all")
     # Replay the prefix of the dataset's frames that holds the wanted ones.
     opts = ReplayOptions(split="all", scene_id=scene_id, progress=False,
                          background=batch_background(ds),
                          max_frames=everything.index(frames[-1]) + 1)
     t0 = time.perf_counter()
-    res = replay(ds, LocalBackend(model), opts)
+    res = replay(ds, backend, opts)  # type: ignore[arg-type]
     secs = time.perf_counter() - t0
+    if descriptors is not None:
+        got = backend.descriptors  # type: ignore[attr-defined]
+        descriptors += [got.get(f, np.zeros((0, 192), np.float32)) for f in frames]
+        ms = 1000 * backend.describe_s / len(frames)  # type: ignore[attr-defined]
+        print(f"  appearance descriptors: {ms:.1f} ms per frame set")
     pred = res.predictions
     if res.failed:
         log.warning("%d frames failed: %s", len(res.failed), res.failed[:3])
@@ -107,33 +155,47 @@ def id_jumps(ds: Dataset, frames: list[int], speed: float = 3.0) -> tuple[int, i
 
 
 def run_site(name: str, ds: Dataset, frames: list[int], times: list[float],
-             threshold: float, score: list[int] | None = None) -> list[np.ndarray]:
-    """Track over ``frames``; score (motmetrics) on ``score`` (default all of them)."""
+             threshold: float, score: list[int] | None = None,
+             appearance: TrackerConfig | None = None) -> list[np.ndarray]:
+    """Track over ``frames``; score (motmetrics) on ``score`` (default all of them).
+    ``appearance``: the appearance settings of the two appearance rows (``None``: none)."""
     print(f"\n## {name}: {len(frames)} frame sets, cameras {ds.calibration.names}")
-    dets, secs = detect_frames(ds, frames, scene_id=name)
+    descs: list[np.ndarray] | None = [] if appearance is not None else None
+    dets, secs = detect_frames(ds, frames, scene_id=name, descriptors=descs)
     print(f"  detection: {secs:.1f} s for {len(frames)} frame sets")
     gts = [ds.ground_truth(f).positions for f in frames]
-    rows = [
-        ("tracker on detections (defaults)", dets, TrackerConfig()),
-        ("tracker on detections, no bridging", dets, TrackerConfig(bridge=0)),
-        ("tracker on GT positions (tracker alone)", gts, TrackerConfig()),
+    rows: list[tuple[str, list[np.ndarray], TrackerConfig, list[np.ndarray] | None]] = [
+        ("tracker on detections (defaults)", dets, TrackerConfig(), None),
+        ("tracker on detections, no bridging", dets, TrackerConfig(bridge=0), None),
+        ("tracker on GT positions (tracker alone)", gts, TrackerConfig(), None),
     ]
+    if appearance is not None:
+        w = appearance.appearance_weight
+        rows += [
+            (f"tracker on detections + appearance (weight {w:g})", dets,
+             replace(appearance, reid_s=0.0), descs),
+            (f"tracker on detections + appearance (weight {w:g}) + re-id "
+             f"({appearance.reid_s:g} s, distance {appearance.reid_max_distance:g})", dets,
+             appearance, descs),
+        ]
     print(f"  defaults: {TrackerConfig().to_dict()}")
     keep = [i for i, f in enumerate(frames) if score is None or f in set(score)]
     if score is not None:
         print(f"  scored on {len(keep)} of the {len(frames)} tracked frame sets")
     header = ("  | run | thr | MOTA | IDF1 | ID sw | MOTP (m) | precision | recall | MT | ML "
-              "| GT ids |")
+              "| GT ids | ms/set |")
     print(header)
-    print("  |" + " --- |" * 11)
-    for label, pos, cfg in rows:
-        ups = track_sequence(pos, times, cfg)
+    print("  |" + " --- |" * 12)
+    for label, pos, cfg, d in rows:
+        t0 = time.perf_counter()
+        ups = track_sequence(pos, times, cfg, d)
+        ms = 1000 * (time.perf_counter() - t0) / max(len(pos), 1)
         for thr in sorted({threshold, 0.5}, reverse=True):
             m = mot_summary(ds, [frames[i] for i in keep], [ups[i] for i in keep], thr)
             print(f"  | {label} | {thr:.1f} m | {100 * m['mota']:.1f} | {100 * m['idf1']:.1f} "
                   f"| {int(m['num_switches'])} | {m['motp']:.3f} | {100 * m['precision']:.1f} "
                   f"| {100 * m['recall']:.1f} | {int(m['mostly_tracked'])} "
-                  f"| {int(m['mostly_lost'])} | {int(m['num_unique_objects'])} |")
+                  f"| {int(m['mostly_lost'])} | {int(m['num_unique_objects'])} | {ms:.2f} |")
     return dets
 
 
@@ -189,7 +251,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-terrace", action="store_true")
     ap.add_argument("--skip-stream", action="store_true",
                     help="do not stream the synthetic site's videos through `dchm run`")
+    ap.add_argument("--appearance-weight", type=float, default=1.0,
+                    help="appearance rows: metres of cost per unit of appearance distance")
+    ap.add_argument("--reid-s", type=float, default=5.0,
+                    help="appearance + re-id row: seconds a dropped track may come back")
+    ap.add_argument("--reid-max-distance", type=float, default=0.3,
+                    help="appearance + re-id row: largest appearance distance of a comeback")
+    ap.add_argument("--no-appearance", action="store_true",
+                    help="leave out the appearance rows (no descriptors computed)")
     args = ap.parse_args(argv)
+    appearance = None if args.no_appearance else TrackerConfig(
+        appearance_weight=args.appearance_weight, reid_s=args.reid_s,
+        reid_max_distance=args.reid_max_distance)
     logging.basicConfig(level=logging.WARNING)
     try:
         import motmetrics  # noqa: F401
@@ -207,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
             ds = Dataset.open(tmp)
             frames = ds.annotated_frames
             times = [f * cfg.frame_interval for f in frames]
-            dets = run_site(f"synthetic-{args.seed}", ds, frames, times, args.threshold)
+            dets = run_site(f"synthetic-{args.seed}", ds, frames, times, args.threshold,
+                            appearance=appearance)
             if not args.skip_stream:
                 stream_site(ds, frames, dets, args.threshold, fps=1.0 / cfg.frame_interval)
 
@@ -229,7 +303,8 @@ def main(argv: list[str] | None = None) -> int:
                 steps, jumps = id_jumps(ds, sel)
                 print(f"terrace-dev personID check, {label}: {jumps} of {steps} same-id steps "
                       "imply > 3 m/s")
-            run_site("terrace-dev", ds, frames, times, args.threshold, score=score)
+            run_site("terrace-dev", ds, frames, times, args.threshold, score=score,
+                     appearance=appearance)
     return 0
 
 
