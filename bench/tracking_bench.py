@@ -4,7 +4,7 @@
                                    [--terrace ../shared/data/terrace-dev] [--terrace-frames N]
                                    [--threshold 1.0] [--skip-synthetic] [--skip-terrace]
                                    [--appearance-weight 1.0] [--reid-s 5.0]
-                                   [--reid-max-distance 0.3] [--no-appearance]
+                                   [--reid-max-distance 0.4] [--no-appearance]
 
 Two sites, each run through the detector with its defaults (the service's replay path,
 ``service.replay.LocalBackend``, the shipped ONNX model when there is one, background
@@ -95,9 +95,9 @@ def _describing_backend(model: object) -> object:
             res = detect_parts(self.runtime, parts)
             total = (time.perf_counter() - t0) * 1000.0
             self.last_masks = dict(res.masks) or None
-            t1 = time.perf_counter()
-            self.descriptors[frame] = descriptors_for(res.detections, res.masks,
-                                                      ds.load_frame(frame).images)
+            images = ds.load_frame(frame).images
+            t1 = time.perf_counter()  # the descriptors alone, not reading the images
+            self.descriptors[frame] = descriptors_for(res.detections, res.masks, images)
             self.describe_s += time.perf_counter() - t1
             return [d.to_dict() for d in res.detections], {**res.timings_ms, "total": total}
 
@@ -255,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="appearance rows: metres of cost per unit of appearance distance")
     ap.add_argument("--reid-s", type=float, default=5.0,
                     help="appearance + re-id row: seconds a dropped track may come back")
-    ap.add_argument("--reid-max-distance", type=float, default=0.3,
+    ap.add_argument("--reid-max-distance", type=float, default=0.4,
                     help="appearance + re-id row: largest appearance distance of a comeback")
     ap.add_argument("--no-appearance", action="store_true",
                     help="leave out the appearance rows (no descriptors computed)")

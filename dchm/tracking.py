@@ -66,6 +66,9 @@ class TrackerConfig:
     default_dt: seconds between frame sets when ``update`` gets no time.
     appearance_weight: metres of cost per unit of appearance distance (0..1) in the
         assignment; 0 = position only (today's tracker).
+    appearance_gate: with ``appearance_weight > 0``, pairs whose appearance distance is
+        above this are refused too (1 = none refused; an unknown appearance counts as
+        :data:`dchm.appearance.MISSING`, 0.5).
     appearance_alpha: weight of the newest descriptor in a track's running mean (0..1].
     appearance_bands: height bands of the descriptors (:func:`dchm.appearance.descriptor`).
     reid_s: seconds a dropped confirmed track stays in the lost pool (0 = no re-id).
@@ -88,6 +91,7 @@ class TrackerConfig:
     max_speed: float = 4.0
     default_dt: float = 0.5
     appearance_weight: float = 0.0
+    appearance_gate: float = 1.0
     appearance_alpha: float = 0.2
     appearance_bands: int = 3
     reid_s: float = 0.0
@@ -103,7 +107,7 @@ class TrackerConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {v!r}")
-        for name in ("appearance_weight", "reid_s", "reid_max_distance"):
+        for name in ("appearance_weight", "appearance_gate", "reid_s", "reid_max_distance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackerConfig.{name} must be a number >= 0, got {v!r}")
@@ -371,7 +375,8 @@ class Tracker:
         cost = np.linalg.norm(pred[:, None, :] - z[None, :, :], axis=2)
         if desc is not None and c.appearance_weight > 0:
             app = self._appearance_cost(self.tracks, desc)
-            cost = np.where(cost <= c.gate_m, cost + c.appearance_weight * app, np.inf)
+            cost = np.where((cost <= c.gate_m) & (app <= c.appearance_gate),
+                            cost + c.appearance_weight * app, np.inf)
             rows, cols = assign(cost, c.gate_m + c.appearance_weight)
         else:
             rows, cols = assign(cost, c.gate_m)

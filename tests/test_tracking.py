@@ -218,3 +218,19 @@ def test_reid_refuses_a_comeback_faster_than_max_speed():
     tr.update(np.zeros((0, 2)), 0.5, np.zeros((0, D)))  # dropped
     far = tr.update(np.array([[9.0, 0.0]]), 1.0, _colour(0, rng)).ids[0]  # 9 m in 1 s
     assert far != a
+
+
+def test_appearance_gate_refuses_a_pair_that_looks_too_different():
+    rng = np.random.default_rng(4)
+    cfg = TrackerConfig(min_hits=1, appearance_weight=1.0, appearance_gate=0.5)
+    tr = Tracker(cfg)
+    a = tr.update(np.array([[0.0, 0.0]]), 0.0, _colour(0, rng)).ids[0]
+    other = tr.update(np.array([[0.2, 0.0]]), 0.5, _colour(5, rng)).ids[0]  # near, blue
+    assert other != a
+    loose = Tracker(replace_gate(cfg, 1.0))
+    a = loose.update(np.array([[0.0, 0.0]]), 0.0, _colour(0, rng)).ids[0]
+    assert loose.update(np.array([[0.2, 0.0]]), 0.5, _colour(5, rng)).ids[0] == a
+
+
+def replace_gate(cfg: TrackerConfig, gate: float) -> TrackerConfig:
+    return TrackerConfig.from_dict({**cfg.to_dict(), "appearance_gate": gate})
