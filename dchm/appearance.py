@@ -28,12 +28,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["MISSING", "descriptor", "descriptors_for", "distance", "distance_matrix"]
+__all__ = ["MISSING", "descriptor", "descriptors_for", "distance", "distance_matrix",
+           "label_histograms"]
 
 #: the distance between descriptors with no band in common (or an empty one)
 MISSING = 0.5
-#: at most this many pixels per band are histogrammed (evenly subsampled), for speed
-MAX_PIXELS = 4000
 
 
 def _size(bands: int, bins: int) -> int:
@@ -53,35 +52,53 @@ def descriptor(image: np.ndarray, mask: np.ndarray, bands: int = 3, bins: int = 
     empty mask gives all zeros).
     """
     n = _size(bands, bins)
-    mask = np.asarray(mask, bool)
-    out = np.zeros((bands, bins * bins), np.float32)
-    rr, cc = np.nonzero(mask)
+    labels = np.asarray(mask, bool).astype(np.int32)
+    got = label_histograms(image, labels, bands, bins).get(1)
+    return np.zeros(n, np.float32) if got is None else got.reshape(n)
+
+
+def label_histograms(image: np.ndarray, labels: np.ndarray, bands: int = 3, bins: int = 8
+                     ) -> dict[int, np.ndarray]:
+    """Every mask of one view at once: label -> ``(bands, bins * bins)`` float32 histograms
+    (see :func:`descriptor`) for each label > 0 of ``labels`` ((h, w) int; ``image`` (H, W,
+    3) uint8 RGB at any resolution, sampled at the labels' resolution, nearest pixel). One
+    colour conversion and one histogram pass per view."""
+    from scipy.ndimage import find_objects
+
+    _size(bands, bins)
+    labels = np.asarray(labels)
+    h, w = labels.shape
+    out: dict[int, np.ndarray] = {}
+    rr, cc = np.nonzero(labels > 0)
     if rr.size == 0:
-        return out.reshape(n)
+        return out
+    lab = labels[rr, cc].astype(np.int64)
     image = np.asarray(image)
-    h, w = mask.shape
     H, W = image.shape[:2]
     if (H, W) != (h, w):
-        rr_i = np.minimum((rr * H) // h, H - 1)
-        cc_i = np.minimum((cc * W) // w, W - 1)
+        px = image[np.minimum((rr * H) // h, H - 1), np.minimum((cc * W) // w, W - 1), :3]
     else:
-        rr_i, cc_i = rr, cc
-    top, bottom = int(rr.min()), int(rr.max()) + 1
-    band = np.minimum(((rr - top) * bands) // max(bottom - top, 1), bands - 1)
-    px = image[rr_i, cc_i, :3].astype(np.uint8).reshape(-1, 1, 3)
-    hsv = cv2.cvtColor(px, cv2.COLOR_RGB2HSV).reshape(-1, 3)
+        px = image[rr, cc, :3]
+    hsv = cv2.cvtColor(np.ascontiguousarray(px, np.uint8).reshape(-1, 1, 3),
+                       cv2.COLOR_RGB2HSV).reshape(-1, 3)
     hue = np.minimum(hsv[:, 0].astype(np.int64) * bins // 180, bins - 1)
     sat = np.minimum(hsv[:, 1].astype(np.int64) * bins // 256, bins - 1)
-    cell = hue * bins + sat
-    for b in range(bands):
-        sel = np.flatnonzero(band == b)
-        if sel.size == 0:
-            continue
-        if sel.size > MAX_PIXELS:
-            sel = sel[np.linspace(0, sel.size - 1, MAX_PIXELS).astype(np.int64)]
-        hist = np.bincount(cell[sel], minlength=bins * bins).astype(np.float32)
-        out[b] = hist / hist.sum()
-    return out.reshape(n)
+    objs = find_objects(labels.astype(np.int32, copy=False))
+    top = np.zeros(len(objs) + 1, np.int64)
+    tall = np.ones(len(objs) + 1, np.int64)
+    for k, sl in enumerate(objs, start=1):
+        if sl is not None:
+            top[k], tall[k] = sl[0].start, max(sl[0].stop - sl[0].start, 1)
+    band = np.minimum(((rr - top[lab]) * bands) // tall[lab], bands - 1)
+    cells = bins * bins
+    key = (lab * bands + band) * cells + hue * bins + sat
+    hist = np.bincount(key, minlength=(len(objs) + 1) * bands * cells).astype(np.float64)
+    hist = hist.reshape(len(objs) + 1, bands, cells)
+    tot = hist.sum(axis=2, keepdims=True)
+    hist = np.divide(hist, tot, out=np.zeros_like(hist), where=tot > 0).astype(np.float32)
+    for k in np.flatnonzero(tot.reshape(len(objs) + 1, bands).sum(axis=1) > 0):
+        out[int(k)] = hist[k]
+    return out
 
 
 def descriptors_for(detections: Sequence[Any], masks: Mapping[str, np.ndarray],
@@ -97,14 +114,18 @@ def descriptors_for(detections: Sequence[Any], masks: Mapping[str, np.ndarray],
     """
     n = _size(bands, bins)
     out = np.zeros((len(detections), bands, bins * bins), np.float32)
+    per_view: dict[str, dict[int, np.ndarray]] = {}
     for i, det in enumerate(detections):
         acc = np.zeros((bands, bins * bins), np.float64)
         seen = np.zeros(bands, np.int64)
         for cam, lab in (getattr(det, "masks", None) or {}).items():
             if cam not in masks or cam not in images:
                 continue
-            d = descriptor(images[cam], np.asarray(masks[cam]) == lab, bands, bins)
-            d = d.reshape(bands, -1)
+            if cam not in per_view:
+                per_view[cam] = label_histograms(images[cam], masks[cam], bands, bins)
+            d = per_view[cam].get(int(lab))
+            if d is None:
+                continue
             has = d.sum(axis=1) > 0
             acc[has] += d[has]
             seen += has
