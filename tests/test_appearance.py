@@ -68,3 +68,16 @@ def test_descriptors_for_combines_the_views_of_each_detection():
     # the new field does not change what a detection is, nor its JSON
     assert dets[0] == Detection(0.0, 0.0, 1.0, ["C1", "C2"])
     assert "masks" not in dets[0].to_dict()
+
+
+def test_label_histograms_equal_each_mask_s_own_descriptor():
+    from dchm.appearance import label_histograms
+
+    a_img, lab = _person((200, 30, 30), (30, 30, 200), w=120)
+    a_img[5:55, 70:90] = (30, 200, 30)
+    lab[5:55, 70:90] = 7  # a second, taller person
+    big = np.repeat(np.repeat(a_img, 3, axis=0), 3, axis=1)  # a full-resolution image
+    got = label_histograms(big, lab)
+    assert sorted(got) == [3, 7]
+    for k in (3, 7):
+        assert np.allclose(got[k].reshape(-1), descriptor(a_img, lab == k))
