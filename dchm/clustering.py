@@ -22,6 +22,7 @@ __all__ = [
     "split_by_masks",
     "cluster_view_counts",
     "cluster_view_masks",
+    "mask_counts",
     "dominant_masks",
     "cluster_masks",
     "expected_points",
@@ -235,34 +236,48 @@ def dominant_masks(clusters: Sequence[Cluster], point_views: np.ndarray,
     return out
 
 
-def cluster_masks(clusters: Sequence[Cluster], point_views: np.ndarray,
-                  point_labels: np.ndarray, min_points: int) -> list[set[tuple[int, int]]]:
-    """Per cluster, the ``(view, label)`` masks that gave it at least ``min_points`` points."""
+MaskCounts = tuple[np.ndarray, np.ndarray]
+
+
+def mask_counts(clusters: Sequence[Cluster], point_views: np.ndarray,
+                point_labels: np.ndarray) -> list[MaskCounts]:
+    """Per cluster, its masks and their point counts: ``(keys, n)`` with keys (K, 2) int
+    ``(view, label)`` (sorted) and n (K,) int, the points each mask gave it."""
     out = []
     for c in clusters:
         keys = np.stack([point_views[c.members], point_labels[c.members]], axis=1)
         if keys.size == 0:
-            out.append(set())
+            out.append((np.zeros((0, 2), np.int64), np.zeros(0, np.int64)))
             continue
-        vals, n = np.unique(keys, axis=0, return_counts=True)
-        out.append({(int(v), int(lab)) for (v, lab), k in zip(vals, n, strict=True)
-                    if k >= min_points})
+        out.append(np.unique(keys, axis=0, return_counts=True))
     return out
 
 
+def cluster_masks(clusters: Sequence[Cluster], point_views: np.ndarray,
+                  point_labels: np.ndarray, min_points: int,
+                  counts: list[MaskCounts] | None = None) -> list[set[tuple[int, int]]]:
+    """Per cluster, the ``(view, label)`` masks that gave it at least ``min_points`` points
+    (``counts``: the clusters' :func:`mask_counts`, when already computed)."""
+    if counts is None:
+        counts = mask_counts(clusters, point_views, point_labels)
+    return [{(int(v), int(lab)) for (v, lab), k in zip(vals, n, strict=True)
+             if k >= min_points} for vals, n in counts]
+
+
 def cluster_view_masks(clusters: Sequence[Cluster], point_views: np.ndarray,
-                       point_labels: np.ndarray, min_points: int) -> list[dict[int, int]]:
+                       point_labels: np.ndarray, min_points: int,
+                       counts: list[MaskCounts] | None = None) -> list[dict[int, int]]:
     """Per cluster, view -> the label of the mask that gave it the most points in that view
-    (views where no mask gave ``min_points`` points are left out; ties: the lower label)."""
+    (views where no mask gave ``min_points`` points are left out; ties: the lower label;
+    ``counts``: the clusters' :func:`mask_counts`, when already computed)."""
+    if counts is None:
+        counts = mask_counts(clusters, point_views, point_labels)
     out = []
-    for c in clusters:
+    for vals, n in counts:
         best: dict[int, tuple[int, int]] = {}
-        keys = np.stack([point_views[c.members], point_labels[c.members]], axis=1)
-        if keys.size:
-            vals, n = np.unique(keys, axis=0, return_counts=True)
-            for (v, lab), k in zip(vals, n, strict=True):
-                if k >= min_points and k > best.get(int(v), (-1, 0))[1]:
-                    best[int(v)] = (int(lab), int(k))
+        for (v, lab), k in zip(vals, n, strict=True):
+            if k >= min_points and k > best.get(int(v), (-1, 0))[1]:
+                best[int(v)] = (int(lab), int(k))
         out.append({v: lab for v, (lab, _) in best.items()})
     return out
 

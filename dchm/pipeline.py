@@ -43,6 +43,7 @@ from .clustering import (
     crop_to_area,
     dominant_masks,
     ground_nms,
+    mask_counts,
     split_by_masks,
 )
 from .config import ClusteringConfig, DetectorConfig, FusionConfig
@@ -646,14 +647,14 @@ class Detector:
             ok[idx] = crop_to_area(centres[idx], self.calibration.ground, cc.ground_margin)
             idx = np.nonzero(ok)[0]
         keep = idx[ground_nms(centres[idx], conf[idx], cc.nms_radius)]
-        if kept_masks is not None and keep.size:
-            for keys in cluster_masks([clusters[i] for i in keep], g.view, g.label,
-                                      cc.min_samples):
+        kept = [clusters[i] for i in keep]
+        per_mask = mask_counts(kept, g.view, g.label)
+        if kept_masks is not None:
+            for keys in cluster_masks(kept, g.view, g.label, cc.min_samples, per_mask):
                 kept_masks |= keys
         names = self.names
         dets = []
-        owners = cluster_view_masks([clusters[i] for i in keep], g.view, g.label,
-                                    cc.min_samples)
+        owners = cluster_view_masks(kept, g.view, g.label, cc.min_samples, per_mask)
         for i, own in zip(keep, owners, strict=True):
             views = [names[v] for v in np.nonzero(counts[i] >= cc.min_samples)[0]]
             dets.append(Detection(float(centres[i, 0]), float(centres[i, 1]), float(conf[i]),
