@@ -259,13 +259,16 @@ class BackgroundSegmenter:
         frame = _check_rgb(frame, f"frame {camera_name!r}")
         with self._lock:
             if (foreground is not None and np.mean(np.asarray(foreground) > 0)
-                    > self.config.bg_max_foreground) or \
-                    float(np.std(frame[::4, ::4])) < self.config.bg_min_contrast:
+                    > self.config.bg_max_foreground) or self._blank(frame):
                 return   # a covered, blanked or grey view: answered, not learned
             if (foreground is not None and camera_name not in self.fitted
                     and camera_name in self._bg and self.config.bg_method == "median"):
                 foreground = self._online_update(frame, camera_name, foreground, people)
             self._observe(frame, camera_name, foreground)
+
+    def _blank(self, frame: np.ndarray) -> bool:
+        """Whether a (H, W, 3) frame is uniform (``bg_min_contrast``): a blanked feed."""
+        return float(np.std(frame[::4, ::4])) < self.config.bg_min_contrast
 
     def learns_online(self, name: str) -> bool:
         """Whether camera ``name`` has an online model (no registered background)."""
@@ -289,10 +292,8 @@ class BackgroundSegmenter:
                        people: np.ndarray | None = None) -> np.ndarray:
         """What an online camera learns before its sample is taken: ghosts are absorbed
         at once (their pixels written into the model and its whole window), the trust of
-        the pixels seen as background grows. Returns the foreground to keep out of the
-        sample (ghosts removed), or ``None`` when the frame is not to be learned (its
-        foreground covers more than ``bg_max_foreground`` of the view: a covered or
-        blanked camera)."""
+        the pixels seen as background grows. Returns the pixels to keep out of the sample
+        (the foreground without its ghosts, or the person boxes where they are trusted)."""
         cfg = self.config
         lab = np.asarray(foreground)
         if lab.shape != frame.shape[:2]:
@@ -443,8 +444,7 @@ class BackgroundSegmenter:
         h, w = image.shape[:2]
         st = self._stats(camera_name, h, w)
         seeded_now = camera_name not in self.fitted and self._frames_seen.get(camera_name, 0) == 0
-        blank = float(np.std(image[::4, ::4])) < self.config.bg_min_contrast
-        level = noise_floor(image, st) if learn and not blank else float("nan")
+        level = noise_floor(image, st) if learn and not self._blank(image) else float("nan")
         if np.isfinite(level) and not seeded_now:
             # (a model seeded from this very frame says nothing of the camera's noise); the
             # first frames are averaged evenly, then the running mean takes over
