@@ -404,3 +404,23 @@ def test_detector_post_detect_replay_and_stream_give_the_same_detections(
     streamed = [[(d["x"], d["y"]) for d in e["detections"]] for e in evs]
     assert streamed == core  # the events round to 0.1 mm, as `core` does
     assert [e["learning"] for e in evs] == core_learning
+
+
+def test_dchm_background_takes_a_config_file(cold: Dataset, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture) -> None:
+    """`--config` is a file or inline JSON here as on every other command."""
+    cfg = tmp_path / "site.yaml"
+    cfg.write_text("segmentation:\n  bg_seed_tolerance: 25\n")
+    out = tmp_path / "bg"
+    rc = cli_main(["background", "--dataset", str(cold.root), "--out", str(out),
+                   "--frames", "4", "--config", str(cfg), "--no-progress"])
+    assert rc == 0
+    from dchm.backgrounds import backgrounds_from_footage
+
+    want = backgrounds_from_footage(cold, max_frames=4,
+                                    config={"segmentation": {"bg_seed_tolerance": 25}})
+    for n in cold.calibration.names:
+        assert np.array_equal(read_image(out / f"{n}.png"), want[n])
+    rc = cli_main(["background", "--dataset", str(cold.root), "--out", str(tmp_path / "x"),
+                   "--config", str(tmp_path / "nope.json"), "--no-progress"])
+    assert rc == 2 and "no such file" in capsys.readouterr().err

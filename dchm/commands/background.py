@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 HELP = ("build each camera's empty-site frame from a dataset's footage (no empty frames "
         "needed) and write DIR/<camera>.png, the background_<camera> parts of PUT "
@@ -21,7 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default 25; more is slower and steadier)")
     p.add_argument("--split", choices=["train", "test", "all"], default="all",
                    help="which of the dataset's frames to take them from (default all)")
-    p.add_argument("--config", default=None, help="DetectorConfig overrides, JSON (the "
+    p.add_argument("--config", default=None, metavar="FILE|JSON",
+                   help="DetectorConfig overrides: a .json / .yaml file or inline JSON (the "
                    "scene's: segmentation.bg_seed_tolerance, fusion.max_side)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -30,13 +30,12 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..backgrounds import backgrounds_from_footage, write_backgrounds
+    from ..configfile import load_config_arg
     from ..datasets import Dataset
 
     if args.frames < 1:
         raise ValueError(f"--frames: expected at least 1, got {args.frames}")
-    config = json.loads(args.config) if args.config else {}
-    if not isinstance(config, dict):
-        raise ValueError("--config: expected a JSON object")
+    config = load_config_arg(args.config)
     ds = Dataset.open(args.dataset)
     frames = ds.split(args.split)
     with tqdm(total=len(ds.calibration.names), desc="background", unit="camera",
