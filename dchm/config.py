@@ -116,6 +116,9 @@ class SegmentationConfig:
         box detector's recall on this site, measured without labels), the boxes alone keep
         people out of the samples, and foreground away from every person (light on glass, a
         reflection) is learned; below it, every foreground blob is kept out (unitless).
+    bg_box_pad: person boxes mark people for an online background (the seed's filled-in
+        pixels, the pixels kept out of its samples) grown by this many pixels on each side
+        (pixels at processing resolution).
     bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
         (0 = no inpainting: the first frame is the seed as it is).
     bg_ghost_min_edge: online models absorb ghosts at once: a foreground blob whose outline
@@ -168,6 +171,7 @@ class SegmentationConfig:
     bg_seed_boxes: bool = True
     bg_seed_score: float = 0.1
     bg_seed_inpaint: int = 5
+    bg_box_pad: int = 2
     bg_box_trust: float = 0.7
     bg_ghost_min_edge: float = 12.0
     fg_threshold: float = 15.0
@@ -206,6 +210,7 @@ class SegmentationConfig:
                               f"{self.bg_seed_boxes!r}")
         _num(self, "bg_seed_score", 0, 1)
         _num(self, "bg_seed_inpaint", 0, 50, integer=True)
+        _num(self, "bg_box_pad", 0, 100, integer=True)
         _num(self, "bg_box_trust", 0, 1)
         _num(self, "bg_ghost_min_edge", 0, 10000)
         if not isinstance(self.bg_adapt, bool):

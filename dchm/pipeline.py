@@ -274,7 +274,7 @@ class Detector:
         if det is None:
             return None
         boxes, _ = det.detect_tiled(image, score_threshold=self.config.segmentation.bg_seed_score)
-        return boxes_mask(boxes, image.shape[:2], margin=2)
+        return boxes_mask(boxes, image.shape[:2], margin=self.config.segmentation.bg_box_pad)
 
     def estimate_depth(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
                        depths: Mapping[str, np.ndarray] | None = None,
@@ -471,7 +471,8 @@ class Detector:
                 continue
             people = None
             if (seg.needs_people(cam.name) or self.box_feet_on) and boxes.available():
-                people = boxes_mask(boxes.get(cam.name), lab.shape, margin=2)
+                people = boxes_mask(boxes.get(cam.name), lab.shape,
+                                    margin=self.config.segmentation.bg_box_pad)
                 if confirmed is not None and confirmed[j].any():
                     seg.note_box_coverage(cam.name, float(people[confirmed[j]].mean()))
             seg.observe(images[cam.name], cam.name, lab, people=people)
