@@ -15,14 +15,18 @@ the named fields of :class:`TrackerConfig`:
   its predicted position (``bridged=True``), so a person the detector loses for a moment
   keeps being shown (and counted) where they must be.
 
-Appearance (optional, off by default: the tracker then behaves exactly as without it):
+Appearance (on by default; without descriptors the tracker is position-only):
 ``update`` may take a descriptor per detection (:mod:`dchm.appearance`, from the detector's
-masks). Each track keeps a running mean of its descriptors (``appearance_alpha``). With
-``appearance_weight > 0`` the assignment cost of a gated pair is ``distance_m + weight *
-appearance_distance`` (the distance in ``[0, 1]``; the gate stays on the position alone).
-With ``reid_s > 0`` a dropped confirmed track waits ``reid_s`` seconds in a *lost pool*;
-a detection no live track takes comes back with its id when its appearance distance is at
-most ``reid_max_distance`` and reaching it needs no more than ``max_speed``.
+masks, one block per camera). Each track keeps a running mean of its descriptors
+(``appearance_alpha``), fed only by detections with no other within
+``appearance_isolation_m``. The assignment cost of a gated pair is ``distance_m +
+appearance_weight * appearance_distance`` (the distance in ``[0, 1]``; the gate stays on
+the position alone). A confirmed track the matching left without a detection gets a second
+chance at a detection nobody took that lies within reach of its last position and looks
+like it (``recover_speed``, ``recover_max_distance``). A dropped confirmed track waits
+``reid_s`` seconds in a *lost pool*; a detection no live track takes comes back with its id
+when its appearance distance is at most ``reid_max_distance`` and reaching it needs no
+more than ``max_speed``.
 
 Quick use::
 
@@ -53,6 +57,11 @@ class TrackerConfig:
 
     gate_m: largest distance between a track's predicted position and a detection that
         may be assigned to it.
+    gate_speed: with ``gate_speed > 0`` a track's gate grows with the time since its last
+        detection: ``min(gate_m, gate_floor_m + gate_speed * seconds)``, so frame sets
+        0.2 s apart do not allow the 1.5 m jumps that 1 s apart need; m/s, 0 = ``gate_m``
+        always.
+    gate_floor_m: the gate at no time elapsed (detection noise of both ends), metres.
     min_hits: birth rule; hits in a row that confirm a tentative track (1 = at once).
     max_missed: death rule; frame sets in a row without a detection after which a
         confirmed track is dropped.
@@ -70,32 +79,57 @@ class TrackerConfig:
         above this are refused too (1 = none refused; an unknown appearance counts as
         :data:`dchm.appearance.MISSING`, 0.5).
     appearance_alpha: weight of the newest descriptor in a track's running mean (0..1].
-    appearance_bands: height bands of the descriptors (:func:`dchm.appearance.descriptor`).
+    appearance_bins: hue and saturation bins of the descriptors' histograms: a descriptor
+        is blocks of ``appearance_bins ** 2`` cells, one per camera and height band
+        (:func:`dchm.appearance.descriptors_for`), compared block by block.
     reid_s: seconds a dropped confirmed track stays in the lost pool (0 = no re-id).
     reid_max_distance: largest appearance distance at which a lost track takes a detection.
+    recover_speed: second chance for a confirmed track this frame set's matching left
+        without a detection (it is coasting): it takes a detection no track took when that
+        lies within ``recover_speed * (seconds since its last detection) + gate_m / 2`` of
+        its last detected position and looks like it (appearance distance at most
+        ``recover_max_distance``); m/s, 0 = off. A person the detector lost for a few frame
+        sets while they turned or stopped keeps their id instead of getting a new one.
+    recover_max_distance: largest appearance distance of such a recovery.
+    appearance_isolation_m: a detection with another within this distance (metres) is
+        matched as usual but does not update its track's appearance (their masks may hold
+        each other's pixels); 0 = every matched detection updates it.
+    coast_damping: a coasting track's velocity is multiplied by this each frame set it is
+        missed (1 = constant velocity; people the detector loses have mostly stopped or
+        turned, so the prediction should not run on).
 
-    The defaults were chosen on two synthetic sites (seeds 20261217 and 20261218, 4
-    cameras, 12 people, 40 frame sets 0.5 s apart, the detector's defaults) among gate
-    0.75 / 1.0 / 1.5 m, min_hits 1 / 2 / 3, max_missed 2 / 4 / 8, bridge 0 / 1 / 2 and
-    accel_std 0.5 / 1 / 2 m/s^2 (mean IDF1 + MOTA): 64.8 / 80.1 against 54.4 / 72.8 for
-    the first guess (1.0 m, 2, 4, 2, 1.0). ``bench/tracking_bench.py`` reports other sites.
+    The motion defaults were chosen on two synthetic sites (seeds 20261217 and 20261218,
+    4 cameras, 12 people, 40 frame sets 0.5 s apart) among gate 0.75 / 1.0 / 1.5 m,
+    min_hits 1 / 2 / 3, max_missed 2 / 4 / 8, bridge 0 / 1 / 2 and accel_std 0.5 / 1 /
+    2 m/s^2. The appearance defaults (weight 1, isolation 0.8 m, recovery 2.5 m/s at
+    distance 0.35, re-id 10 s at 0.5) and bridge 2 were chosen on eight synthetic crossing
+    scenes (``dchm simulate --preset crossing``, seeds 1-8; the detector's defaults), mean
+    IDF1 77.0 -> 86.6, ID switches 9 -> 5 per scene, and then checked on EPFL Terrace
+    frames (74.2 -> 82.7, 12 -> 6); ``gate_speed`` and ``coast_damping`` helped Terrace and
+    lost on the crossing scenes, so they stay off. ``docs/tracking.md`` has the table.
     """
 
     gate_m: float = 1.5
+    gate_speed: float = 0.0
+    gate_floor_m: float = 0.5
     min_hits: int = 2
     max_missed: int = 8
-    bridge: int = 1
+    bridge: int = 2
     accel_std: float = 2.0
     meas_std: float = 0.15
     init_speed_std: float = 1.0
     max_speed: float = 4.0
     default_dt: float = 0.5
-    appearance_weight: float = 0.0
+    appearance_weight: float = 1.0
     appearance_gate: float = 1.0
     appearance_alpha: float = 0.2
-    appearance_bands: int = 3
-    reid_s: float = 0.0
-    reid_max_distance: float = 0.3
+    appearance_bins: int = 8
+    reid_s: float = 10.0
+    reid_max_distance: float = 0.5
+    recover_speed: float = 2.5
+    recover_max_distance: float = 0.35
+    appearance_isolation_m: float = 0.8
+    coast_damping: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "accel_std", "meas_std", "init_speed_std", "max_speed",
@@ -107,7 +141,9 @@ class TrackerConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {v!r}")
-        for name in ("appearance_weight", "appearance_gate", "reid_s", "reid_max_distance"):
+        for name in ("appearance_weight", "appearance_gate", "reid_s", "reid_max_distance",
+                     "recover_speed", "recover_max_distance", "appearance_isolation_m",
+                     "gate_speed", "gate_floor_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackerConfig.{name} must be a number >= 0, got {v!r}")
@@ -115,15 +151,25 @@ class TrackerConfig:
                 and 0 < self.appearance_alpha <= 1):
             raise ValueError("TrackerConfig.appearance_alpha must be in (0, 1], got "
                              f"{self.appearance_alpha!r}")
-        if not (isinstance(self.appearance_bands, int) and self.appearance_bands >= 1):
-            raise ValueError("TrackerConfig.appearance_bands must be an integer >= 1, got "
-                             f"{self.appearance_bands!r}")
+        if not (isinstance(self.appearance_bins, int) and self.appearance_bins >= 1):
+            raise ValueError("TrackerConfig.appearance_bins must be an integer >= 1, got "
+                             f"{self.appearance_bins!r}")
+        if not (isinstance(self.coast_damping, (int, float)) and 0 < self.coast_damping <= 1):
+            raise ValueError("TrackerConfig.coast_damping must be in (0, 1], got "
+                             f"{self.coast_damping!r}")
         if not (isinstance(self.bridge, int) and 0 <= self.bridge):
             raise ValueError(f"TrackerConfig.bridge must be an integer >= 0, got "
                              f"{self.bridge!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def position_only(cls, **overrides: Any) -> TrackerConfig:
+        """The defaults with every use of appearance off (weight, re-id and recovery 0): the
+        tracker then ignores descriptors, as it does when it is given none."""
+        return replace(cls(), **{"appearance_weight": 0.0, "reid_s": 0.0,
+                                 "recover_speed": 0.0, **overrides})
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> TrackerConfig:
@@ -145,7 +191,9 @@ class Track:
     streak: hits in a row; missed: frame sets in a row without one; confirmed: born
     (``streak`` reached ``min_hits`` once). age: frame sets since birth. appearance: the
     running mean of its detections' descriptors, or ``None``. last_seen: time of its last
-    detection (s); lost_at: when it was dropped into the lost pool (s), else ``None``.
+    detection (s); lost_at: when it was dropped into the lost pool (s), else ``None``;
+    last_z: its last detection's position (metres). how, association: how it took its
+    last detection and how sure that was (see :class:`TrackedPoint`).
     """
 
     id: int
@@ -159,6 +207,9 @@ class Track:
     appearance: np.ndarray | None = None
     last_seen: float = 0.0
     lost_at: float | None = None
+    last_z: tuple[float, float] = (0.0, 0.0)
+    how: str = "born"
+    association: float | None = None
 
     @property
     def position(self) -> tuple[float, float]:
@@ -174,7 +225,14 @@ class TrackedPoint:
     """A confirmed track as reported for one frame set.
 
     id, x, y (metres), vx, vy (m/s); detection: the index of the detection assigned this
-    frame set, or -1 when ``bridged`` (reported at the predicted position).
+    frame set, or -1 when ``bridged`` (reported at the predicted position). age: frame sets
+    since the track was born; hits: detections it has taken. how: how it got this frame
+    set's detection: ``"matched"`` (the first matching: prediction and appearance),
+    ``"recovered"`` (the second chance of a coasting track, ``recover_speed``),
+    ``"reidentified"`` (from the lost pool, ``reid_s``), ``"born"`` (a new track), or
+    ``"bridged"``. association: how sure that step was, in [0, 1]: 1 minus its cost over
+    the largest cost it could have had (the gate), ``None`` for ``born``, 0 for
+    ``bridged``.
     """
 
     id: int
@@ -184,11 +242,18 @@ class TrackedPoint:
     vy: float
     detection: int
     bridged: bool
+    age: int = 1
+    hits: int = 1
+    how: str = "matched"
+    association: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"id": self.id, "x": round(self.x, 4), "y": round(self.y, 4),
                 "vx": round(self.vx, 4), "vy": round(self.vy, 4),
-                "detection": self.detection, "bridged": self.bridged}
+                "detection": self.detection, "bridged": self.bridged, "age": self.age,
+                "hits": self.hits, "how": self.how,
+                "association": (None if self.association is None
+                                else round(self.association, 3))}
 
 
 @dataclass(frozen=True)
@@ -279,7 +344,8 @@ class Tracker:
         c = self.config
         cov = np.diag([c.meas_std ** 2, c.meas_std ** 2,
                        c.init_speed_std ** 2, c.init_speed_std ** 2])
-        tr = Track(self._next_id, np.array([z[0], z[1], 0.0, 0.0]), cov)
+        tr = Track(self._next_id, np.array([z[0], z[1], 0.0, 0.0]), cov,
+                   last_z=(float(z[0]), float(z[1])))
         self._next_id += 1
         if c.min_hits <= 1:
             tr.confirmed = True
@@ -293,9 +359,9 @@ class Tracker:
         if tr.appearance is None:
             tr.appearance = desc.astype(np.float32).copy()
             return
-        nb = self.config.appearance_bands
-        old = tr.appearance.reshape(nb, -1)
-        new = desc.reshape(nb, -1)
+        cells = self.config.appearance_bins ** 2
+        old = tr.appearance.reshape(-1, cells)
+        new = desc.reshape(-1, cells)
         a = self.config.appearance_alpha
         has_old = old.sum(axis=1, keepdims=True) > 0
         has_new = new.sum(axis=1, keepdims=True) > 0
@@ -311,7 +377,7 @@ class Tracker:
         have = [i for i, tr in enumerate(tracks) if tr.appearance is not None]
         if have and len(desc):
             mem = np.stack([tracks[i].appearance for i in have])  # type: ignore[misc]
-            out[have] = distance_matrix(mem, desc, self.config.appearance_bands)
+            out[have] = distance_matrix(mem, desc, mem.shape[1] // self.config.appearance_bins ** 2)
         return out
 
     def _revive(self, z: np.ndarray, desc: np.ndarray, todo: np.ndarray,
@@ -336,11 +402,44 @@ class Tracker:
             tr.missed, tr.streak, tr.lost_at = 0, 1, None
             tr.hits += 1
             tr.last_seen = t
+            tr.last_z = (float(zk[0]), float(zk[1]))
+            tr.how = "reidentified"
+            tr.association = max(0.0, 1.0 - float(app[r, k]) / max(c.reid_max_distance, 1e-9))
             self._remember(tr, desc[todo[k]])
             out[int(todo[k])] = tr
         taken = set(map(id, out.values()))
         self.lost = [tr for tr in self.lost if id(tr) not in taken]
         return out
+
+    @property
+    def uses_appearance(self) -> bool:
+        """Whether descriptors given to :meth:`update` are used (appearance in the cost,
+        re-identification or recovery on)."""
+        c = self.config
+        return c.appearance_weight > 0 or c.reid_s > 0 or c.recover_speed > 0
+
+    def _recover(self, z: np.ndarray, desc: np.ndarray, taken_tracks: set[int],
+                 taken_dets: set[int], t: float, dt: float
+                 ) -> list[tuple[int, int, str, float]]:
+        """Second-chance pairs (track index, detection index, ``"recovered"``, how sure)
+        between the confirmed tracks and the detections the first matching left alone
+        (``recover_speed``)."""
+        c = self.config
+        rows = [i for i, tr in enumerate(self.tracks) if i not in taken_tracks and tr.confirmed]
+        cols = [k for k in range(len(z)) if k not in taken_dets]
+        if not rows or not cols:
+            return []
+        tracks = [self.tracks[i] for i in rows]
+        app = self._appearance_cost(tracks, desc[cols])
+        last = np.array([tr.last_z for tr in tracks]).reshape(-1, 2)
+        reach = np.array([c.recover_speed * max(t - tr.last_seen, dt) + c.gate_m / 2
+                          for tr in tracks])
+        far = np.linalg.norm(last[:, None, :] - z[cols][None, :, :], axis=2)
+        ok = (far <= reach[:, None]) & (app <= c.recover_max_distance)
+        r, k = assign(np.where(ok, app, np.inf), c.recover_max_distance)
+        return [(rows[a], cols[b], "recovered",
+                 1.0 - float(app[a, b]) / max(c.recover_max_distance, 1e-9))
+                for a, b in zip(r.tolist(), k.tolist(), strict=True)]
 
     def update(self, positions: np.ndarray, t: float | None = None,
                descriptors: np.ndarray | None = None) -> TrackUpdate:
@@ -350,7 +449,7 @@ class Tracker:
         ``None`` = ``default_dt`` after the previous one. A time that goes backwards (a
         restarted stream) resets the tracker. descriptors: optional (N, D) appearance
         descriptors (:func:`dchm.appearance.descriptors_for`; an all-zero row = unknown);
-        used only with ``appearance_weight > 0`` or ``reid_s > 0``.
+        used only when :attr:`uses_appearance`.
 
         Returns a :class:`TrackUpdate`: per detection its confirmed track id (or -1), and
         the confirmed tracks reported for this frame set.
@@ -368,25 +467,43 @@ class Tracker:
         if self.tracks:
             self._predict(dt)
         desc = None
-        if descriptors is not None and (c.appearance_weight > 0 or c.reid_s > 0):
+        if descriptors is not None and self.uses_appearance:
             desc = np.asarray(descriptors, np.float32)
             desc = desc.reshape(len(z), desc.shape[-1] if desc.ndim > 1 else -1)
+        # Detections with a neighbour closer than appearance_isolation_m may carry a
+        # neighbour's pixels (their masks touch): they are matched but not remembered.
+        crowded = np.zeros(len(z), bool)
+        if len(z) > 1 and c.appearance_isolation_m > 0:
+            dd = np.linalg.norm(z[:, None, :] - z[None, :, :], axis=2)
+            np.fill_diagonal(dd, np.inf)
+            crowded = dd.min(axis=1) < c.appearance_isolation_m
         pred = np.array([tr.state[:2] for tr in self.tracks]).reshape(-1, 2)
         cost = np.linalg.norm(pred[:, None, :] - z[None, :, :], axis=2)
+        if c.gate_speed > 0 and len(self.tracks):
+            since = np.array([max(t - tr.last_seen, dt) for tr in self.tracks])
+            gate = np.minimum(c.gate_m, c.gate_floor_m + c.gate_speed * since)
+            cost = np.where(cost <= gate[:, None], cost, np.inf)
         if desc is not None and c.appearance_weight > 0:
             app = self._appearance_cost(self.tracks, desc)
             cost = np.where((cost <= c.gate_m) & (app <= c.appearance_gate),
                             cost + c.appearance_weight * app, np.inf)
-            rows, cols = assign(cost, c.gate_m + c.appearance_weight)
+            limit = c.gate_m + c.appearance_weight
         else:
-            rows, cols = assign(cost, c.gate_m)
+            limit = c.gate_m
+        rows, cols = assign(cost, limit)
         det_track = np.full(len(z), -1, np.int64)
-        matched_tracks = set(rows.tolist())
-        for r, k in zip(rows, cols, strict=True):
+        pairs = [(r, k, "matched", 1.0 - float(cost[r, k]) / limit)
+                 for r, k in zip(rows.tolist(), cols.tolist(), strict=True)]
+        if desc is not None and c.recover_speed > 0:
+            pairs += self._recover(z, desc, set(rows.tolist()), set(cols.tolist()), t, dt)
+        matched_tracks = {r for r, *_ in pairs}
+        for r, k, how, sure in pairs:
             tr = self.tracks[r]
+            tr.how, tr.association = how, max(0.0, min(1.0, sure))
             self._correct(tr, z[k])
             tr.last_seen = t
-            if desc is not None:
+            tr.last_z = (float(z[k, 0]), float(z[k, 1]))
+            if desc is not None and not crowded[k]:
                 self._remember(tr, desc[k])
             tr.hits += 1
             tr.streak += 1
@@ -403,6 +520,7 @@ class Tracker:
             tr.missed += 1
             tr.streak = 0
             tr.age += 1
+            tr.state[2:] *= c.coast_damping
             if tr.confirmed and tr.missed < c.max_missed:
                 survivors.append(tr)
             elif tr.confirmed and c.reid_s > 0 and tr.appearance is not None:
@@ -429,22 +547,28 @@ class Tracker:
             new_tracks.append((k, tr))
         ids = np.full(len(z), -1, np.int64)
         reported: list[TrackedPoint] = []
+        def point(tr: Track, k: int) -> TrackedPoint:
+            if k < 0:
+                return TrackedPoint(tr.id, *tr.position, *tr.velocity, -1, True, tr.age,
+                                    tr.hits, "bridged", 0.0)
+            return TrackedPoint(tr.id, *tr.position, *tr.velocity, k, False, tr.age,
+                                tr.hits, tr.how, tr.association)
+
         for k in range(len(z)):
             r = det_track[k]
             if r >= 0:
                 tr = self.tracks[r]
                 if tr.confirmed:
                     ids[k] = tr.id
-                    reported.append(TrackedPoint(tr.id, *tr.position, *tr.velocity, int(k),
-                                                 False))
+                    reported.append(point(tr, int(k)))
         for k, tr in new_tracks:
             if tr.confirmed:
                 ids[k] = tr.id
-                reported.append(TrackedPoint(tr.id, *tr.position, *tr.velocity, int(k), False))
+                reported.append(point(tr, int(k)))
         for tr in survivors:
             if index_of[id(tr)] not in matched_tracks and tr.confirmed and \
                     tr.missed <= c.bridge:
-                reported.append(TrackedPoint(tr.id, *tr.position, *tr.velocity, -1, True))
+                reported.append(point(tr, -1))
         self.tracks = survivors + [tr for _, tr in new_tracks]
         reported.sort(key=lambda p: p.id)
         return TrackUpdate(ids, reported)

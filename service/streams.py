@@ -820,8 +820,25 @@ class StreamSession:
             self._subsets[cams] = prepared
         return prepared
 
+    def _describe(self, detections: list[Any], masks: dict[str, np.ndarray],
+                  images: dict[str, np.ndarray], timings: dict[str, float]
+                  ) -> np.ndarray | None:
+        """The detections' appearance descriptors (one block per camera of the scene, from
+        the detector's own masks) when the tracker uses them, else ``None``; their time
+        goes in ``timings["appearance"]``."""
+        if not self.tracker.uses_appearance:
+            return None
+        from dchm.appearance import descriptors_for
+
+        t0 = time.perf_counter()
+        desc = descriptors_for(detections, masks, images,
+                               cameras=list(self.scene.calibration.names),
+                               bins=self.tracker.config.appearance_bins)
+        timings["appearance"] = round((time.perf_counter() - t0) * 1000.0, 3)
+        return desc
+
     def _detect(self, fs: FrameSetInput) -> tuple[list[tuple[float, float, float, list[str]]],
-                                                  dict[str, float]]:
+                                                  dict[str, float], np.ndarray | None]:
         from .detection import detect_parts
 
         t0 = time.perf_counter()
@@ -835,8 +852,10 @@ class StreamSession:
             res = detect_parts(self.runtime, Parts(fields={"scene": self.scene.scene_id},
                                                    files=files), learn)
             self.learning = res.learning
-            return ([_plain(d) for d in res.detections],
-                    {"encode": round(encode_ms, 3), **res.timings_ms})
+            timings = {"encode": round(encode_ms, 3), **res.timings_ms}
+            desc = self._describe(res.detections, res.masks,
+                                  {c: f.image for c, f in fs.frames.items()}, timings)
+            return [_plain(d) for d in res.detections], timings, desc
         # Some cameras left out: their subset's detector on the frames as they are (scaled
         # by the detector's decode factors, as a decode would).
         cams = tuple(c for c in self.scene.calibration.names if c in fs.frames)
@@ -855,10 +874,11 @@ class StreamSession:
         tm = {"decode": round(prep_ms, 3)}
         tm.update({("detector_total" if k == "total" else k): round(v, 3)
                    for k, v in out.timings_ms.items()})
-        return [_plain(d) for d in out.detections], tm
+        desc = self._describe(out.detections, out.masks, images, tm)
+        return [_plain(d) for d in out.detections], tm, desc
 
     def _event(self, fs: FrameSetInput, dets: list[tuple[float, float, float, list[str]]],
-               timings: dict[str, float]) -> dict[str, Any]:
+               timings: dict[str, float], desc: np.ndarray | None = None) -> dict[str, Any]:
         first = min(fs.frames.values(), key=lambda f: f.t)
         pos = np.array([[d[0], d[1]] for d in dets], np.float64).reshape(-1, 2)
         if self.sync == "index":  # file time: frame number / frame rate
@@ -867,7 +887,9 @@ class StreamSession:
                 first.index * self.tracker.config.default_dt
         else:
             t_stream = first.t
-        up = self.tracker.update(pos, t_stream)
+        t0 = time.perf_counter()
+        up = self.tracker.update(pos, t_stream, desc)
+        timings = {**timings, "track": round((time.perf_counter() - t0) * 1000.0, 3)}
         cal = self.scene.calibration
         det_out = []
         for k, (x, y, c, views) in enumerate(dets):
@@ -907,7 +929,7 @@ class StreamSession:
                         self.cond.wait(0.05)
                         continue
                 try:
-                    dets, timings = self._detect(fs)
+                    dets, timings, desc = self._detect(fs)
                 except Exception as exc:
                     gone = self._scene_gone()
                     if gone is not None:  # deleted or replaced while this set ran
@@ -918,7 +940,7 @@ class StreamSession:
                     log.warning("stream %s: frame set refused: %s", sid, exc)
                     self.error = str(exc)
                     continue
-                event = self._event(fs, dets, timings)
+                event = self._event(fs, dets, timings, desc)
                 self.last_images = {c: f.image for c, f in fs.frames.items()}
                 self.recent_images.append((event["frame_set"], self.last_images))
                 self.last_event = event

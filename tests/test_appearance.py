@@ -81,3 +81,24 @@ def test_label_histograms_equal_each_mask_s_own_descriptor():
     assert sorted(got) == [3, 7]
     for k in (3, 7):
         assert np.allclose(got[k].reshape(-1), descriptor(a_img, lab == k))
+
+
+def test_descriptors_for_per_camera_keeps_each_view_in_its_own_block():
+    a_img, lab = _person((200, 30, 30), (30, 30, 200))
+    b_img, _ = _person((30, 200, 30), (200, 200, 30))
+    images = {"C1": a_img, "C2": b_img}
+    masks = {"C1": lab, "C2": lab}
+    dets = [Detection(0.0, 0.0, 1.0, ["C1", "C2"], {"C1": 3, "C2": 3}),
+            Detection(1.0, 0.0, 1.0, ["C2"], {"C2": 3})]
+    d = descriptors_for(dets, masks, images, cameras=["C1", "C2", "C3"])
+    assert d.shape == (2, 3 * 192)
+    blocks = d.reshape(2, 3, 192)
+    assert np.allclose(blocks[0, 0], descriptor(a_img, lab == 3))
+    assert np.allclose(blocks[0, 1], descriptor(b_img, lab == 3))
+    assert not blocks[0, 2].any() and not blocks[1, 0].any()  # cameras that do not see it
+    # compared block by block: the second detection shares only C2 with the first, where
+    # they look the same; the views combined they would not
+    m = distance_matrix(d[:1], d[1:], bands=9)
+    assert m[0, 0] == pytest.approx(0.0, abs=1e-6)
+    combined = descriptors_for(dets, masks, images)
+    assert distance(combined[0], combined[1]) > 0.3

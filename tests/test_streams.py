@@ -454,12 +454,12 @@ def test_a_frame_set_without_one_camera_runs_the_real_detector(video_scene: Path
     full = ds.load_frame(1).images
     now = time.monotonic()
     frames = {c: Frame(1, now, time.time(), full[c]) for c in ("C1", "C2", "C3")}
-    dets, timings = s._detect(FrameSetInput(frames, ["C4"], 0))
+    dets, timings, _ = s._detect(FrameSetInput(frames, ["C4"], 0))
     # The learning state of the cameras' detector goes into the event.
     ev = s._event(FrameSetInput(frames, ["C4"], 0), dets, timings)
     assert s.learning is not None and s.learning["state"] in ("warming_up", "ready", "fixed")
     assert ev["learning"] == s.learning and set(ev["learning"]["trusted"]) == set(frames)
-    dets_all, _ = s._detect(FrameSetInput({**frames, "C4": Frame(1, now, time.time(),
+    dets_all, _, _ = s._detect(FrameSetInput({**frames, "C4": Frame(1, now, time.time(),
                                                                  full["C4"])}, [], 0))
     assert dets and dets_all and "detector_total" in timings
     assert all(set(v) <= {"C1", "C2", "C3"} for *_, v in dets)

@@ -62,3 +62,25 @@ def test_equals_motmetrics_on_random_sequences() -> None:
         assert ours.fp == int(ref["num_false_positives"].iloc[0])
         assert ours.mota == pytest.approx(100 * float(ref["mota"].iloc[0]))
         assert ours.motp == pytest.approx(float(ref["motp"].iloc[0]))
+
+
+def test_hota_known_answers():
+    from dchm.track_metrics import evaluate_hota
+
+    frames = list(range(10))
+    gt = np.array([[f, 7, 1.0, 2.0] for f in frames], float)
+    perfect = evaluate_hota(gt, np.array([[f, 3, 1.0, 2.0] for f in frames], float))
+    assert (perfect.hota, perfect.deta, perfect.assa) == pytest.approx((100.0, 100.0, 100.0))
+    # the track's id changes half way: every detection right, association 1/2
+    split = np.array([[f, 1 if f < 5 else 2, 1.0, 2.0] for f in frames], float)
+    r = evaluate_hota(gt, split)
+    assert r.deta == pytest.approx(100.0) and r.assa == pytest.approx(50.0)
+    assert r.hota == pytest.approx(100.0 * np.sqrt(0.5))
+    # 0.5 m off at a 1 m threshold: similarity 0.5, a match for the alphas up to 0.5
+    off = evaluate_hota(gt, np.array([[f, 3, 1.5, 2.0] for f in frames], float))
+    assert off.deta == pytest.approx(100.0 * 10 / 19)
+    # nothing found: zero; a scored frame with no rows counts nothing either way
+    assert evaluate_hota(gt, np.zeros((0, 4))).hota == 0.0
+    assert evaluate_hota(gt, split, frames=frames + [50]).n_frames == 11
+    with pytest.raises(ValueError):
+        evaluate_hota(gt, split, threshold=0.0)

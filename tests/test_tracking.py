@@ -161,11 +161,12 @@ def _swapped(cfg: TrackerConfig, seed: int) -> bool:
 def test_appearance_keeps_people_who_meet_and_pause_apart():
     seeds = range(10)
     # position alone: the pause kills the velocity, the tracks bounce back (they swap)
-    assert sum(_swapped(TrackerConfig(), s) for s in seeds) >= 8
+    assert sum(_swapped(TrackerConfig.position_only(), s) for s in seeds) >= 8
+    assert not any(_swapped(TrackerConfig(), s) for s in seeds)  # the defaults use colour
     assert not any(_swapped(TrackerConfig(appearance_weight=2.0), s) for s in seeds)
 
 
-def test_defaults_ignore_descriptors_and_reproduce_the_position_tracker():
+def test_position_only_ignores_descriptors_and_equals_the_defaults_given_none():
     rng = np.random.default_rng(3)
     frames, descs = [], []
     for _ in range(40):  # people coming and going, clutter, misses
@@ -174,9 +175,9 @@ def test_defaults_ignore_descriptors_and_reproduce_the_position_tracker():
         descs.append(rng.random((n, D)).astype(np.float32))
     times = [0.5 * i for i in range(40)]
     base = track_sequence(frames, times)
-    for cfg, d in ((TrackerConfig(), descs),
-                   (TrackerConfig(appearance_weight=0.0, reid_s=0.0), descs),
-                   (TrackerConfig(appearance_weight=1.0), None)):  # no descriptors given
+    for cfg, d in ((TrackerConfig.position_only(), descs),
+                   (TrackerConfig(appearance_weight=0.0, reid_s=0.0, recover_speed=0.0), descs),
+                   (TrackerConfig(appearance_weight=2.0), None)):  # no descriptors given
         got = track_sequence(frames, times, cfg, d)
         for a, b in zip(base, got, strict=True):
             assert np.array_equal(a.ids, b.ids) and a.tracks == b.tracks
@@ -234,3 +235,59 @@ def test_appearance_gate_refuses_a_pair_that_looks_too_different():
 
 def replace_gate(cfg: TrackerConfig, gate: float) -> TrackerConfig:
     return TrackerConfig.from_dict({**cfg.to_dict(), "appearance_gate": gate})
+
+
+def _turn_and_back(recover_speed: float) -> tuple[int, int]:
+    """A red person walks +x at 1.2 m/s, is missed for 3 frame sets while they turn back,
+    and is detected again 1.2 m behind the coasting prediction (beyond the gate); a blue
+    person stands 3 m away throughout. Returns (id before, id after)."""
+    rng = np.random.default_rng(5)
+    tr = Tracker(TrackerConfig(min_hits=1, recover_speed=recover_speed, reid_s=0.0))
+    blue = np.array([[0.0, 3.0]])
+    first = -1
+    for i in range(6):
+        out = tr.update(np.array([[0.6 * i, 0.0], *blue]), 0.5 * i,
+                        np.concatenate([_colour(0, rng), _colour(5, rng)]))
+        first = int(out.ids[0])
+    for i in range(6, 9):  # missed while turning back; the prediction runs on to x = 4.8
+        tr.update(blue, 0.5 * i, _colour(5, rng))
+    out = tr.update(np.array([[2.4, 0.3], *blue]), 4.5,
+                    np.concatenate([_colour(0, rng), _colour(5, rng)]))
+    return first, int(out.ids[0])
+
+
+def test_a_coasting_track_recovers_a_detection_that_looks_like_it():
+    first, back = _turn_and_back(recover_speed=2.5)
+    assert back == first
+    first, back = _turn_and_back(recover_speed=0.0)  # no second chance: a new id
+    assert back != first
+
+
+def test_crowded_detections_do_not_update_the_track_appearance():
+    rng = np.random.default_rng(6)
+    red, blue = _colour(0, rng), _colour(5, rng)
+    for iso, changes in ((0.8, False), (0.0, True)):
+        tr = Tracker(TrackerConfig(min_hits=1, appearance_isolation_m=iso))
+        tr.update(np.array([[0.0, 0.0]]), 0.0, red)
+        before = tr.tracks[0].appearance.copy()
+        # a second person 0.5 m away: the first detection's mask may hold blue pixels
+        tr.update(np.array([[0.0, 0.0], [0.5, 0.0]]), 0.5,
+                  np.concatenate([0.5 * red + 0.5 * blue, blue]))
+        assert (not np.allclose(tr.tracks[0].appearance, before)) == changes
+
+
+def test_reported_tracks_say_age_hits_how_and_association():
+    rng = np.random.default_rng(7)
+    tr = Tracker(TrackerConfig(min_hits=1, bridge=1))
+    out = tr.update(np.array([[0.0, 0.0]]), 0.0, _colour(0, rng))
+    p = out.tracks[0]
+    assert (p.age, p.hits, p.how, p.association) == (1, 1, "born", None)
+    out = tr.update(np.array([[0.5, 0.0]]), 0.5, _colour(0, rng))
+    p = out.tracks[0]
+    assert (p.age, p.hits, p.how) == (2, 2, "matched") and 0.5 < p.association <= 1.0
+    far = tr.update(np.array([[1.9, 0.0]]), 1.0, _colour(0, rng)).tracks[0]
+    assert far.how == "matched" and far.association < p.association  # a worse fit
+    gone = tr.update(np.zeros((0, 2)), 1.5, np.zeros((0, D))).tracks[0]
+    assert (gone.how, gone.association, gone.bridged) == ("bridged", 0.0, True)
+    js = gone.to_dict()
+    assert {"age", "hits", "how", "association"} <= set(js) and js["age"] == 4

@@ -8,10 +8,10 @@ from typing import Any
 HELP = ("generate a synthetic multi-camera scene (images, GT depth, masks, annotations, "
         "backgrounds, gt.txt); --preset cold-start writes the cold-start bench scene")
 
-_DEFAULT_CAMERAS = {"wildtrack": 7, "multiviewx": 6}
+_DEFAULT_CAMERAS = {"wildtrack": 7, "multiviewx": 6, "courtyard": 4}
 #: Preset names of ``--preset`` (``dchm.simulation.PRESETS``; listed here so ``--help``
 #: needs no numpy import).
-_PRESETS = ("cold-start", "cold-start-tiny")
+_PRESETS = ("cold-start", "cold-start-tiny", "crossing", "crossing-tiny")
 #: Flag destination -> SceneConfig field, for the flags that take a value.
 _VALUE_FIELDS = {"layout": "layout", "cameras": "cameras", "people": "people",
                  "frames": "frames", "seed": "seed", "width": "width", "height": "height",
@@ -30,12 +30,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "standing still for most of the 40 frame sets, light drifting "
                              "+25%%, noise 2, exposure jitter 0.03, 480 x 270; "
                              "cold-start-tiny = the same recipe at 6 people, 12 frames, "
-                             "240 x 136 (docs/simulation.md)")
+                             "240 x 136; crossing = the tracking bench scene: a courtyard "
+                             "(8 x 10 m), 4 cameras, 8 people who cross and pause, 60 frame "
+                             "sets 0.4 s apart; crossing-tiny = 5 people, 16 frames "
+                             "(docs/simulation.md)")
     parser.add_argument("--layout", choices=sorted(_DEFAULT_CAMERAS), default=None,
-                        help="site: wildtrack (12 x 36 m, 7 cameras) or multiviewx "
-                             "(25 x 16 m, 6 cameras); default wildtrack")
+                        help="site: wildtrack (12 x 36 m, 7 cameras), multiviewx "
+                             "(25 x 16 m, 6 cameras) or courtyard (8 x 10 m, 4 cameras); "
+                             "default wildtrack")
     parser.add_argument("--cameras", type=int, default=None,
-                        help="number of cameras (default 7 for wildtrack, 6 for multiviewx)")
+                        help="number of cameras (default 7 for wildtrack, 6 for multiviewx, 4 for "
+                             "courtyard)")
     parser.add_argument("--people", type=int, default=None,
                         help="number of people (default 30)")
     parser.add_argument("--frames", type=int, default=None, help="frame sets (default 10)")

@@ -13,7 +13,14 @@ people standing from frame 0, lighting drift).
 """
 
 from .config import LAYOUTS, SceneConfig, SimulationError
-from .presets import PRESETS, cold_start_scene_config, cold_start_tiny_config, preset_config
+from .presets import (
+    PRESETS,
+    cold_start_scene_config,
+    cold_start_tiny_config,
+    crossing_scene_config,
+    crossing_tiny_config,
+    preset_config,
+)
 from .scene import GRID_CELL, Scene, SceneFrame, drift_gain, generate_scene, grid_shape
 from .video import VIDEO_DIR, write_videos
 from .writer import SceneSummary, annotations, coverage, write_scene
@@ -26,6 +33,8 @@ __all__ = [
     "PRESETS",
     "cold_start_scene_config",
     "cold_start_tiny_config",
+    "crossing_scene_config",
+    "crossing_tiny_config",
     "preset_config",
     "Scene",
     "SceneFrame",

@@ -14,7 +14,7 @@ from typing import Any, Literal
 __all__ = ["SimulationError", "SceneConfig", "LAYOUTS", "MIN_IMAGE_SIDE"]
 
 #: Site layouts the generator knows (see :mod:`dchm.simulation.layouts`).
-LAYOUTS = ("wildtrack", "multiviewx")
+LAYOUTS = ("wildtrack", "multiviewx", "courtyard")
 #: Smallest accepted image side, pixels (smaller renders carry no usable geometry).
 MIN_IMAGE_SIDE = 48
 _REFERENCE_PIXELS = 960 * 540  # image area at which min_visible_pixels is counted
@@ -30,8 +30,10 @@ class SceneConfig:
 
     Site and cameras
     ----------------
-    layout: ``"wildtrack"`` (12 x 36 m area, x in [-3, 9], y in [-9, 27]) or
-        ``"multiviewx"`` (25 x 16 m area, x in [0, 25], y in [0, 16]).
+    layout: ``"wildtrack"`` (12 x 36 m area, x in [-3, 9], y in [-9, 27]),
+        ``"multiviewx"`` (25 x 16 m area, x in [0, 25], y in [0, 16]) or ``"courtyard"``
+        (8 x 10 m, x in [0, 8], y in [0, 10]: a terrace-sized site that every camera of
+        a few sees most of, where people pass close to each other).
     cameras: number of cameras (>= 2), placed around the edges of the area.
     width, height: image size, pixels.
     hfov_deg: horizontal field of view range, degrees (drawn per camera).
@@ -103,7 +105,7 @@ class SceneConfig:
     seed: the only source of randomness; the same seed gives identical output bytes.
     """
 
-    layout: Literal["wildtrack", "multiviewx"] = "wildtrack"
+    layout: Literal["wildtrack", "multiviewx", "courtyard"] = "wildtrack"
     cameras: int = 7
     people: int = 30
     frames: int = 10

@@ -19,10 +19,11 @@ from .config import SceneConfig
 
 __all__ = ["site_area", "look_at", "make_cameras", "StaticBox", "make_objects", "OBJECT_KINDS"]
 
-#: Ground areas (metres) of the two layouts.
+#: Ground areas (metres) of the layouts.
 _AREAS = {
     "wildtrack": ((-3.0, 9.0), (-9.0, 27.0)),
     "multiviewx": ((0.0, 25.0), (0.0, 16.0)),
+    "courtyard": ((0.0, 8.0), (0.0, 10.0)),
 }
 
 #: Object kinds: name -> (size x, size y, size z) metres (x, y swapped at random).
