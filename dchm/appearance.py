@@ -58,21 +58,26 @@ def descriptor(image: np.ndarray, mask: np.ndarray, bands: int = 3, bins: int = 
     return np.zeros(n, np.float32) if got is None else got.reshape(n)
 
 
-def label_histograms(image: np.ndarray, labels: np.ndarray, bands: int = 3, bins: int = 8
-                     ) -> dict[int, np.ndarray]:
+def label_histograms(image: np.ndarray, labels: np.ndarray, bands: int = 3, bins: int = 8,
+                     stride: int = 1) -> dict[int, np.ndarray]:
     """Every mask of one view at once: label -> ``(bands, bins * bins)`` float32 histograms
     (see :func:`descriptor`) for each label > 0 of ``labels`` ((h, w) int; ``image`` (H, W,
     3) uint8 RGB at any resolution, sampled at the labels' resolution, nearest pixel). One
-    colour conversion and one histogram pass per view."""
+    colour conversion and one histogram pass per view. stride: sample every ``stride``-th
+    row and column of the labels (2 = a quarter of the pixels, 4x faster, nearly the same
+    histograms)."""
     from scipy.ndimage import find_objects
 
     _size(bands, bins)
     labels = np.asarray(labels)
     h, w = labels.shape
     out: dict[int, np.ndarray] = {}
-    rr, cc = np.nonzero(labels > 0)
+    if not (isinstance(stride, int) and stride >= 1):
+        raise ValueError(f"appearance: stride must be an integer >= 1, got {stride!r}")
+    rr, cc = np.nonzero(labels[::stride, ::stride] > 0)
     if rr.size == 0:
         return out
+    rr, cc = rr * stride, cc * stride
     lab = labels[rr, cc].astype(np.int64)
     image = np.asarray(image)
     H, W = image.shape[:2]
@@ -104,7 +109,7 @@ def label_histograms(image: np.ndarray, labels: np.ndarray, bands: int = 3, bins
 
 def descriptors_for(detections: Sequence[Any], masks: Mapping[str, np.ndarray],
                     images: Mapping[str, np.ndarray], bands: int = 3, bins: int = 8,
-                    cameras: Sequence[str] | None = None) -> np.ndarray:
+                    cameras: Sequence[str] | None = None, stride: int = 1) -> np.ndarray:
     """(N, D) float32: per detection, the descriptors of the views that see it.
 
     detections: objects with a ``masks`` mapping camera -> label
@@ -120,7 +125,8 @@ def descriptors_for(detections: Sequence[Any], masks: Mapping[str, np.ndarray],
     cameras' white balance and exposure differ (on EPFL Terrace, the chance that a person
     looks closer to themselves 1 s later than to someone within 2 m rises from 0.85 to
     0.93). :func:`distance_matrix` takes either layout with ``bands = D // (bins * bins)``.
-    A detection with no known mask gets zeros.
+    stride: mask pixels sampled (:func:`label_histograms`). A detection with no known mask
+    gets zeros.
     """
     _size(bands, bins)
     cells = bins * bins
@@ -137,7 +143,8 @@ def descriptors_for(detections: Sequence[Any], masks: Mapping[str, np.ndarray],
             if order is not None and cam not in order:
                 continue
             if cam not in per_view:
-                per_view[cam] = label_histograms(images[cam], masks[cam], bands, bins)
+                per_view[cam] = label_histograms(images[cam], masks[cam], bands, bins,
+                                                 stride)
             d = per_view[cam].get(int(lab))
             if d is None:
                 continue

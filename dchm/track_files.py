@@ -12,7 +12,9 @@ its predicted position).
   3D form (no image box; world x, y in metres in columns 8 and 9, z unknown), read by
   py-motmetrics and the MOT tool kits; frame numbers as given, not shifted;
 * JSON lines (``write_track_jsonl``): one object per frame set, ``{"frame", "frame_set",
-  "timestamp", "tracks": [{"id", "x", "y", "vx", "vy", "bridged", "confidence"}]}``.
+  "timestamp", "tracks": [{"id", "x", "y", "vx", "vy", "bridged", "age", "how",
+  "association", "confidence"}]}`` (``age``: frame sets since the track was born; ``how``
+  and ``association``: how sure its association was, :class:`dchm.tracking.TrackedPoint`).
 """
 
 from __future__ import annotations

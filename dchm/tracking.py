@@ -82,6 +82,9 @@ class TrackerConfig:
     appearance_bins: hue and saturation bins of the descriptors' histograms: a descriptor
         is blocks of ``appearance_bins ** 2`` cells, one per camera and height band
         (:func:`dchm.appearance.descriptors_for`), compared block by block.
+    appearance_stride: the descriptors sample every this-many-th row and column of the
+        masks (2: a quarter of the pixels, four times faster; the same tracks on the
+        crossing scenes and on Terrace as 1).
     reid_s: seconds a dropped confirmed track stays in the lost pool (0 = no re-id).
     reid_max_distance: largest appearance distance at which a lost track takes a detection.
     recover_speed: second chance for a confirmed track this frame set's matching left
@@ -94,6 +97,11 @@ class TrackerConfig:
     appearance_isolation_m: a detection with another within this distance (metres) is
         matched as usual but does not update its track's appearance (their masks may hold
         each other's pixels); 0 = every matched detection updates it.
+    birth_clearance_m: a detection no track took starts no new track when it lies within
+        this distance (metres) of a detection a track took this frame set: the detector
+        sometimes splits one person into two detections, and the second one would otherwise
+        become a track that steals the person's id a frame set later; 0 = every unmatched
+        detection starts a track.
     coast_damping: a coasting track's velocity is multiplied by this each frame set it is
         missed (1 = constant velocity; people the detector loses have mostly stopped or
         turned, so the prediction should not run on).
@@ -104,9 +112,10 @@ class TrackerConfig:
     2 m/s^2. The appearance defaults (weight 1, isolation 0.8 m, recovery 2.5 m/s at
     distance 0.35, re-id 10 s at 0.5) and bridge 2 were chosen on eight synthetic crossing
     scenes (``dchm simulate --preset crossing``, seeds 1-8; the detector's defaults), mean
-    IDF1 77.0 -> 86.6, ID switches 9 -> 5 per scene, and then checked on EPFL Terrace
-    frames (74.2 -> 82.7, 12 -> 6); ``gate_speed`` and ``coast_damping`` helped Terrace and
-    lost on the crossing scenes, so they stay off. ``docs/tracking.md`` has the table.
+    IDF1 77.0 -> 86.6, ID switches 9 -> 5 per scene (birth clearance 0.5 m: 87.0), and
+    then checked on EPFL Terrace frames (74.2 -> 82.7, 12 -> 6); ``gate_speed`` and
+    ``coast_damping`` helped Terrace and lost on the crossing scenes, so they stay off.
+    ``docs/tracking.md`` has the table.
     """
 
     gate_m: float = 1.5
@@ -124,11 +133,13 @@ class TrackerConfig:
     appearance_gate: float = 1.0
     appearance_alpha: float = 0.2
     appearance_bins: int = 8
+    appearance_stride: int = 2
     reid_s: float = 10.0
     reid_max_distance: float = 0.5
     recover_speed: float = 2.5
     recover_max_distance: float = 0.35
     appearance_isolation_m: float = 0.8
+    birth_clearance_m: float = 0.5
     coast_damping: float = 1.0
 
     def __post_init__(self) -> None:
@@ -143,7 +154,7 @@ class TrackerConfig:
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {v!r}")
         for name in ("appearance_weight", "appearance_gate", "reid_s", "reid_max_distance",
                      "recover_speed", "recover_max_distance", "appearance_isolation_m",
-                     "gate_speed", "gate_floor_m"):
+                     "gate_speed", "gate_floor_m", "birth_clearance_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackerConfig.{name} must be a number >= 0, got {v!r}")
@@ -151,6 +162,9 @@ class TrackerConfig:
                 and 0 < self.appearance_alpha <= 1):
             raise ValueError("TrackerConfig.appearance_alpha must be in (0, 1], got "
                              f"{self.appearance_alpha!r}")
+        if not (isinstance(self.appearance_stride, int) and self.appearance_stride >= 1):
+            raise ValueError("TrackerConfig.appearance_stride must be an integer >= 1, got "
+                             f"{self.appearance_stride!r}")
         if not (isinstance(self.appearance_bins, int) and self.appearance_bins >= 1):
             raise ValueError("TrackerConfig.appearance_bins must be an integer >= 1, got "
                              f"{self.appearance_bins!r}")
@@ -536,10 +550,14 @@ class Tracker:
         revived = (self._revive(z, desc, todo, t) if desc is not None and c.reid_s > 0
                    else {})
         new_tracks = []
+        taken = z[det_track >= 0]
         for k in todo:
             if int(k) in revived:
                 new_tracks.append((k, revived[int(k)]))
                 continue
+            if c.birth_clearance_m > 0 and len(taken) and float(np.min(np.linalg.norm(
+                    taken - z[k], axis=1))) < c.birth_clearance_m:
+                continue  # a second detection of a tracked person: no new track
             tr = self._new_track(z[k])
             tr.last_seen = t
             if desc is not None:

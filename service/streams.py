@@ -833,7 +833,8 @@ class StreamSession:
         t0 = time.perf_counter()
         desc = descriptors_for(detections, masks, images,
                                cameras=list(self.scene.calibration.names),
-                               bins=self.tracker.config.appearance_bins)
+                               bins=self.tracker.config.appearance_bins,
+                               stride=self.tracker.config.appearance_stride)
         timings["appearance"] = round((time.perf_counter() - t0) * 1000.0, 3)
         return desc
 

@@ -374,11 +374,21 @@ def test_detector_post_detect_replay_and_stream_give_the_same_detections(
     frames = cold.frames
     assert frames == list(range(FRAMES))
     det = Detector(cold.calibration, config=DetectorConfig().replace(depth={"kind": "cardboard"}))
-    core, core_learning = [], []
+    from dchm.appearance import descriptors_for
+    from dchm.tracking import Tracker, TrackerConfig
+
+    tracker = Tracker(TrackerConfig())
+    core, core_learning, core_tracks = [], [], []
     for f in frames:
-        res = det.detect(cold.load_frame(f).images)
+        images = cold.load_frame(f).images
+        res = det.detect(images)
         core.append([(round(d.x, 4), round(d.y, 4)) for d in res.detections])
         core_learning.append(res.learning.to_dict())
+        desc = descriptors_for(res.detections, res.masks, images,
+                               cameras=cold.calibration.names, stride=2)
+        up = tracker.update(np.array([[d.x, d.y] for d in res.detections]).reshape(-1, 2),
+                            f / 2.0, desc)  # the videos are 2 fps
+        core_tracks.append([(t.id, t.how, t.age) for t in up.tracks])
     assert core_learning[0]["state"] == "warming_up" and any(core)
 
     _register(client, cold, "same")
@@ -404,6 +414,9 @@ def test_detector_post_detect_replay_and_stream_give_the_same_detections(
     streamed = [[(d["x"], d["y"]) for d in e["detections"]] for e in evs]
     assert streamed == core  # the events round to 0.1 mm, as `core` does
     assert [e["learning"] for e in evs] == core_learning
+    # the stream's tracker sees the same colours (its own descriptors of the same masks)
+    assert [[(t["id"], t["how"], t["age"]) for t in e["tracks"]] for e in evs] == core_tracks
+    assert any(core_tracks) and all("appearance" in e["timings_ms"] for e in evs)
 
 
 def test_dchm_background_takes_a_config_file(cold: Dataset, tmp_path: Path,

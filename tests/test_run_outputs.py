@@ -75,8 +75,8 @@ def test_run_numbers_by_dataset_frame_scores_and_writes_tracks(
     lines = [json.loads(s) for s in jl.read_text().splitlines()]
     assert [r["frame"] for r in lines] == [0, 5, 10, 15]
     assert sum(len(r["tracks"]) for r in lines) == len(plain)
-    assert all({"id", "x", "y", "bridged", "confidence"} <= set(t) for r in lines
-               for t in r["tracks"])
+    assert all({"id", "x", "y", "bridged", "confidence", "age", "how", "association"}
+               <= set(t) for r in lines for t in r["tracks"])
 
 
 def test_run_stream_numbers_on_request(stepped: Path, tmp_path: Path,

@@ -314,6 +314,24 @@ def test_multiviewx_layout() -> None:
     assert scene.grid.to_dict() == {"nx": 1000, "ny": 640, "origin": [0.0, 0.0], "cell": 0.025}
 
 
+def test_courtyard_crossing_scene_sees_people_in_several_views_and_walks_smoothly() -> None:
+    from dchm.simulation import crossing_scene_config, crossing_tiny_config
+
+    cfg = crossing_scene_config(frames=12, width=240, height=136)
+    scene = generate_scene(cfg)
+    assert scene.calibration.ground.x_range == (0.0, 8.0)
+    assert len(scene.calibration.cameras) == 4 and cfg.people == 8
+    views = np.concatenate([scene.render(f).views_per_person() for f in (0, 6, 11)])
+    assert np.median(views) >= 2  # a terrace-like site: most people in a few views
+    # the walk: a constant-velocity guess one step ahead misses by little
+    p = scene.trajectories.positions
+    err = np.linalg.norm(2 * p[1:-1] - p[:-2] - p[2:], axis=2)
+    assert np.median(err) < 0.1
+    tiny = crossing_tiny_config()
+    assert (tiny.people, tiny.frames, tiny.layout) == (5, 16, "courtyard")
+    assert preset_config("crossing", seed=4).seed == 4
+
+
 @pytest.mark.parametrize("kwargs", [dict(people=-1), dict(frames=0), dict(cameras=1),
                                     dict(width=20), dict(jpeg_quality=0),
                                     dict(layout="moon"), dict(exposure_jitter=1.5)])

@@ -291,3 +291,15 @@ def test_reported_tracks_say_age_hits_how_and_association():
     assert (gone.how, gone.association, gone.bridged) == ("bridged", 0.0, True)
     js = gone.to_dict()
     assert {"age", "hits", "how", "association"} <= set(js) and js["age"] == 4
+
+
+def test_a_split_detection_next_to_a_tracked_person_starts_no_track():
+    for clearance, tracks in ((0.5, 1), (0.0, 2)):
+        tr = Tracker(TrackerConfig(min_hits=1, birth_clearance_m=clearance))
+        tr.update(np.array([[0.0, 0.0]]), 0.0)
+        tr.update(np.array([[0.1, 0.0], [0.4, 0.0]]), 0.5)  # a second detection 0.3 m away
+        assert len(tr.tracks) == tracks
+    tr = Tracker(TrackerConfig(min_hits=1))
+    tr.update(np.array([[0.0, 0.0]]), 0.0)
+    tr.update(np.array([[0.1, 0.0], [1.5, 0.0]]), 0.5)  # someone else, farther
+    assert len(tr.tracks) == 2

@@ -285,7 +285,8 @@ def run(args: argparse.Namespace) -> int:
             rows.extend((frame, d["x"], d["y"]) for d in dets)
             records.append({"frame": frame, "frame_set": ev["frame_set"],
                             "timestamp": ev["timestamp"], "tracks": [
-                                {**{k: t[k] for k in ("id", "x", "y", "vx", "vy", "bridged")},
+                                {**{k: t[k] for k in ("id", "x", "y", "vx", "vy", "bridged",
+                                                      "age", "how", "association")},
                                  "confidence": dets[t["detection"]]["confidence"]
                                  if t["detection"] >= 0 else 0.0} for t in ev["tracks"]]})
             state["people"], state["tracks"] = len(dets), len(ev["tracks"])

@@ -1,0 +1,99 @@
+"""What tracking adds per frame set: appearance descriptors + the tracker, at 30 people.
+
+    python bench/tracking_latency.py [--people 30] [--cameras 4] [--frames 8] [--rounds 5]
+                                     [--size 960x540]
+
+A synthetic site (``dchm simulate``'s generator, Wildtrack layout, ``--people`` walking) is
+run through :class:`dchm.Detector` (background from the scene's empty frames, the shipped
+depth model when there is one) once, keeping each frame set's detections, masks and
+images. Then, ``--rounds`` times over those frame sets, it times what a stream does after
+the detector: :func:`dchm.appearance.descriptors_for` (one block per camera) and
+:meth:`dchm.tracking.Tracker.update` with the default :class:`~dchm.tracking.TrackerConfig`,
+beside the position-only tracker. Prints the median ms per frame set of each, the
+detector's own median time for scale, and whether descriptors + tracker stay within the
+10 ms budget. Timings are this machine's; compare them as ratios to the detector's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+BUDGET_MS = 10.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--people", type=int, default=30)
+    ap.add_argument("--cameras", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--size", default="960x540", help="image size WxH")
+    args = ap.parse_args(argv)
+
+    from dchm import Detector
+    from dchm.appearance import descriptors_for
+    from dchm.datasets import Dataset
+    from dchm.simulation import SceneConfig, write_scene
+    from dchm.tracking import Tracker, TrackerConfig
+
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    cfg = SceneConfig(cameras=args.cameras, people=args.people, frames=args.frames,
+                      width=w, height=h, seed=20261218)
+    with tempfile.TemporaryDirectory(prefix="dchm-tracklat-") as tmp:
+        write_scene(tmp, cfg)
+        ds = Dataset.open(tmp)
+        det = Detector(ds.calibration)
+        bgs = ds.backgrounds()
+        det.segmenter.fit({c: [bgs[c]] for c in ds.calibration.names})
+        sets, det_ms = [], []
+        for f in ds.frames:
+            images = ds.load_frame(f).images
+            t0 = time.perf_counter()
+            res = det.detect(images)
+            det_ms.append((time.perf_counter() - t0) * 1000.0)
+            sets.append((res, images))
+    names = list(ds.calibration.names)
+    people = np.mean([len(r.detections) for r, _ in sets])
+    desc_ms, track_ms, plain_ms = [], [], []
+    for _ in range(args.rounds):
+        tracker, plain = Tracker(TrackerConfig()), Tracker(TrackerConfig.position_only())
+        for i, (res, images) in enumerate(sets):
+            pos = np.array([[d.x, d.y] for d in res.detections]).reshape(-1, 2)
+            t0 = time.perf_counter()
+            desc = descriptors_for(res.detections, res.masks, images, cameras=names,
+                                   stride=tracker.config.appearance_stride)
+            t1 = time.perf_counter()
+            tracker.update(pos, 0.5 * i, desc)
+            t2 = time.perf_counter()
+            plain.update(pos, 0.5 * i)
+            t3 = time.perf_counter()
+            desc_ms.append((t1 - t0) * 1000.0)
+            track_ms.append((t2 - t1) * 1000.0)
+            plain_ms.append((t3 - t2) * 1000.0)
+    d, t, p = (float(np.median(v)) for v in (desc_ms, track_ms, plain_ms))
+    total = d + t
+    print(f"site: {args.cameras} cameras {w}x{h}, {args.people} people walking, "
+          f"{people:.1f} detections per frame set, {len(sets)} frame sets x {args.rounds} rounds")
+    print("| step | median ms / frame set |\n| --- | ---: |")
+    print(f"| detector (Detector.detect, for scale) | {np.median(det_ms):.1f} |")
+    print(f"| appearance descriptors (descriptors_for, per camera) | {d:.2f} |")
+    print(f"| tracker, defaults (appearance) | {t:.2f} |")
+    print(f"| tracker, position only | {p:.2f} |")
+    print(f"| tracking total (descriptors + tracker) | {total:.2f} |")
+    print(f"tracking adds {total:.2f} ms per frame set ({100 * total / np.median(det_ms):.1f} % "
+          f"of the detector): {'within' if total <= BUDGET_MS else 'OVER'} the "
+          f"{BUDGET_MS:g} ms budget")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
