@@ -209,9 +209,10 @@ def _tile(ds: Dataset, frame: int, xy: np.ndarray, size: int = 96) -> tuple[np.n
 
 def switch_picture(ds: Dataset, frames: list[int], events: object, out: Path, name: str,
                    worst: int = 4) -> int:
-    """Draw the worst ID switches of a run: per switch one row, the person who switched and
-    the person who held their new id before, each before (the previous scored frame) and
-    after. "Worst" = the switches of the people with the longest run of one id before.
+    """Draw the worst ID switches of a run: per switch one row, the person who switched
+    (at the previous scored frame and at the switch) and the person who held their new id
+    last (then, and at the switch; blank when the id was new). "Worst" = the switches of the
+    people with the longest run of one id before.
     Returns how many were drawn (0: no switch, nothing written)."""
     import matplotlib
 
@@ -221,19 +222,18 @@ def switch_picture(ds: Dataset, frames: list[int], events: object, out: Path, na
     ev = events  # motmetrics' table: (FrameId, Event) -> Type, OId, HId, D
     rows = []
     last: dict[int, tuple[int, int]] = {}  # person -> (track, frames in a row with it)
-    holder: dict[tuple[int, int], int] = {}  # (frame index, track) -> person
-    for (fi, _), r in ev.iterrows():  # type: ignore[attr-defined]
-        if r.Type in ("MATCH", "SWITCH"):
-            holder[(int(fi), int(r.HId))] = int(r.OId)
+    held: dict[int, tuple[int, int]] = {}  # track -> (person, frame index) who last held it
     for (fi, _), r in ev.iterrows():  # type: ignore[attr-defined]
         if r.Type not in ("MATCH", "SWITCH"):
             continue
-        o, h = int(r.OId), int(r.HId)
+        o, h, fi = int(r.OId), int(r.HId), int(fi)
         prev = last.get(o)
         if r.Type == "SWITCH" and prev is not None and fi > 0:
-            other = holder.get((int(fi) - 1, h))
-            rows.append((prev[1], int(fi), o, prev[0], h, other))
+            other = held.get(h)
+            rows.append((prev[1], fi, o, prev[0], h,
+                         None if other is None or other[0] == o else other))
         last[o] = (h, prev[1] + 1 if prev is not None and prev[0] == h else 1)
+        held[h] = (o, fi)
     if not rows:
         return 0
     rows.sort(key=lambda r: -r[0])
@@ -241,11 +241,12 @@ def switch_picture(ds: Dataset, frames: list[int], events: object, out: Path, na
     fig, axes = plt.subplots(len(rows), 4, figsize=(8, 2.3 * len(rows)), squeeze=False)
     for ax_row, (_run, fi, o, h_old, h_new, other) in zip(axes, rows, strict=True):
         before, after = frames[fi - 1], frames[fi]
+        who, when = other if other is not None else (None, fi)
         for k, (person, f, label) in enumerate([
                 (o, before, f"person {o} @ {before}: track {h_old}"),
                 (o, after, f"person {o} @ {after}: track {h_new}"),
-                (other, before, f"person {other} @ {before}: track {h_new}"),
-                (other, after, f"person {other} @ {after}")]):
+                (who, frames[when], f"person {who} @ {frames[when]}: track {h_new}"),
+                (who, after, f"person {who} @ {after}")]):
             ax = ax_row[k]
             ax.axis("off")
             if person is None:
