@@ -5,6 +5,7 @@ definition), per site, with and without appearance, and a picture of the worst s
     python bench/tracking_bench.py [--crossing-seeds 1-8] [--terrace ../shared/data/terrace-dev]
                                    [--terrace-frames N] [--threshold 1.0] [--skip-crossing]
                                    [--skip-terrace] [--skip-stream] [--out bench/results]
+                                   [--frame-steps 3]
                                    [--config JSON]
 
 Sites, each run through the detector with its defaults (the service's replay path,
@@ -14,9 +15,11 @@ background: the dataset's background/ folder or the per-camera consensus of its 
 
 * synthetic crossing scenes (``dchm simulate --preset crossing``: a courtyard, 4 cameras,
   8 people who cross and pause, 60 frame sets 0.4 s apart; the generator knows every
-  identity), one per seed; the first is also written as 4 lossless videos and streamed
-  through ``dchm run`` (the stream path, its own tracker and descriptors): the bench says
-  whether its detections and track ids equal the replay's;
+  identity), one per seed, also tracked at every ``--frame-steps``-th frame set (a lower
+  frame rate: 3 = 1.2 s apart, what a live site at ~1 fps gives); the first is also
+  written as 4 lossless videos and streamed through ``dchm run`` (the stream path, its
+  own tracker and descriptors): the bench says whether its detections and track ids
+  equal the replay's;
 * ``../shared/data/terrace-dev`` (real footage, 4 cameras, annotations carry ``personID``),
   skipped with a message when the folder is absent. Its ``personID`` persists only over the
   frames that are multiples of 25 (the bench prints the check): every annotated frame is
@@ -377,6 +380,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="do not stream the first crossing scene through `dchm run`")
     ap.add_argument("--out", default=str(REPO / "bench" / "results"),
                     help="folder for the worst-switch pictures")
+    ap.add_argument("--frame-steps", default="3",
+                    help="also track the crossing scenes at every k-th frame set (k=3: 1.2 s "
+                         "apart, a live site at ~1 fps); comma-separated, '' = none")
     ap.add_argument("--config", default=None,
                     help="TrackerConfig overrides of the defaults row (inline JSON)")
     args = ap.parse_args(argv)
@@ -387,6 +393,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("tracking_bench: needs motmetrics (pip install -e '.[dev]')") from None
     config = TrackerConfig.from_dict(json.loads(args.config) if args.config else None)
     out = Path(args.out)
+    steps = [int(v) for v in args.frame_steps.split(",") if v.strip()]
     print(f"defaults row: {config.to_dict()}")
 
     if not args.skip_crossing:
@@ -403,6 +410,15 @@ def main(argv: list[str] | None = None) -> int:
                 dets, descs, res = run_site(f"crossing-{seed}", ds, frames, times,
                                             args.threshold, config=config,
                                             out=out if n == 0 else None)
+                for step in steps:  # the same scene at a lower frame rate
+                    keep = list(range(0, len(frames), step))
+                    sub = [frames[i] for i in keep]
+                    for label, c, d in (("defaults (appearance)", config, descs),
+                                        ("position only", TrackerConfig.position_only(), None)):
+                        ups = track_sequence([dets[i] for i in keep], [times[i] for i in keep],
+                                             c, None if d is None else [d[i] for i in keep])
+                        res[f"{label}, every {step} ({step * cfg.frame_interval:.1f} s)"] = \
+                            mot_summary(ds, sub, ups, args.threshold)
                 per_seed.append(res)
                 if n == 0 and not args.skip_stream:
                     stream_site(ds, frames, dets, descs, times, args.threshold,

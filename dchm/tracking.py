@@ -57,11 +57,9 @@ class TrackerConfig:
 
     gate_m: largest distance between a track's predicted position and a detection that
         may be assigned to it.
-    gate_speed: with ``gate_speed > 0`` a track's gate grows with the time since its last
-        detection: ``min(gate_m, gate_floor_m + gate_speed * seconds)``, so frame sets
-        0.2 s apart do not allow the 1.5 m jumps that 1 s apart need; m/s, 0 = ``gate_m``
-        always.
-    gate_floor_m: the gate at no time elapsed (detection noise of both ends), metres.
+    gate_speed: the gate widens for frame sets far apart: ``max(gate_m, gate_speed * dt)``
+        for a frame set ``dt`` seconds after the previous one, m/s (0 = ``gate_m``
+        always). At 2.5 fps and faster it is ``gate_m``; at 1 fps, 2.5 m.
     min_hits: birth rule; hits in a row that confirm a tentative track (1 = at once).
     max_missed: death rule; frame sets in a row without a detection after which a
         confirmed track is dropped.
@@ -113,14 +111,17 @@ class TrackerConfig:
     distance 0.35, re-id 10 s at 0.5) and bridge 2 were chosen on eight synthetic crossing
     scenes (``dchm simulate --preset crossing``, seeds 1-8; the detector's defaults), mean
     IDF1 77.0 -> 86.6, ID switches 9 -> 5 per scene (birth clearance 0.5 m: 87.0), and
-    then checked on EPFL Terrace frames (74.2 -> 82.7, 12 -> 6); ``gate_speed`` and
-    ``coast_damping`` helped Terrace and lost on the crossing scenes, so they stay off.
+    then checked on EPFL Terrace frames (74.2 -> 82.7, 12 -> 6); a gate that shrinks for
+    frame sets close together and ``coast_damping`` helped Terrace and lost on the crossing
+    scenes, so they stay out. ``gate_speed`` 3 m/s (the gate widening for frame sets far
+    apart) changes nothing at 0.4 s and on Terrace, and lifts the crossing scenes tracked
+    every third frame set (1.2 s apart, a live site at about 1 fps) from MOTA 61.9 / IDF1
+    65.9 to 74.3 / 75.9.
     ``docs/tracking.md`` has the table.
     """
 
     gate_m: float = 1.5
-    gate_speed: float = 0.0
-    gate_floor_m: float = 0.5
+    gate_speed: float = 3.0
     min_hits: int = 2
     max_missed: int = 8
     bridge: int = 2
@@ -154,7 +155,7 @@ class TrackerConfig:
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {v!r}")
         for name in ("appearance_weight", "appearance_gate", "reid_s", "reid_max_distance",
                      "recover_speed", "recover_max_distance", "appearance_isolation_m",
-                     "gate_speed", "gate_floor_m", "birth_clearance_m"):
+                     "gate_speed", "birth_clearance_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackerConfig.{name} must be a number >= 0, got {v!r}")
@@ -425,6 +426,11 @@ class Tracker:
         self.lost = [tr for tr in self.lost if id(tr) not in taken]
         return out
 
+    def gate(self, dt: float) -> float:
+        """The matching gate for a frame set ``dt`` seconds after the previous one, metres:
+        ``max(gate_m, gate_speed * dt)``."""
+        return max(self.config.gate_m, self.config.gate_speed * dt)
+
     @property
     def uses_appearance(self) -> bool:
         """Whether descriptors given to :meth:`update` are used (appearance in the cost,
@@ -493,17 +499,14 @@ class Tracker:
             crowded = dd.min(axis=1) < c.appearance_isolation_m
         pred = np.array([tr.state[:2] for tr in self.tracks]).reshape(-1, 2)
         cost = np.linalg.norm(pred[:, None, :] - z[None, :, :], axis=2)
-        if c.gate_speed > 0 and len(self.tracks):
-            since = np.array([max(t - tr.last_seen, dt) for tr in self.tracks])
-            gate = np.minimum(c.gate_m, c.gate_floor_m + c.gate_speed * since)
-            cost = np.where(cost <= gate[:, None], cost, np.inf)
+        gate = self.gate(dt)
         if desc is not None and c.appearance_weight > 0:
             app = self._appearance_cost(self.tracks, desc)
-            cost = np.where((cost <= c.gate_m) & (app <= c.appearance_gate),
+            cost = np.where((cost <= gate) & (app <= c.appearance_gate),
                             cost + c.appearance_weight * app, np.inf)
-            limit = c.gate_m + c.appearance_weight
+            limit = gate + c.appearance_weight
         else:
-            limit = c.gate_m
+            limit = gate
         rows, cols = assign(cost, limit)
         det_track = np.full(len(z), -1, np.int64)
         pairs = [(r, k, "matched", 1.0 - float(cost[r, k]) / limit)

@@ -74,10 +74,20 @@ def test_bridging_reports_the_predicted_position_and_keeps_the_id():
 
 
 def test_gate_in_metres_refuses_far_detections():
-    tr = Tracker(TrackerConfig(min_hits=1, gate_m=0.5))
+    tr = Tracker(TrackerConfig(min_hits=1, gate_m=0.5, gate_speed=0.0))
     a = tr.update(np.array([[0.0, 0.0]]), t=0.0).ids[0]
     b = tr.update(np.array([[0.0, 0.8]]), t=0.5).ids[0]  # 0.8 m away: a new person
     assert a > 0 and b > 0 and a != b
+
+
+def test_the_gate_widens_for_frame_sets_far_apart():
+    for speed, same in ((3.0, True), (0.0, False)):
+        tr = Tracker(TrackerConfig(min_hits=1, gate_speed=speed))
+        assert tr.gate(0.4) == 1.5  # frames close together: gate_m
+        a = tr.update(np.array([[0.0, 0.0]]), t=0.0).ids[0]
+        b = tr.update(np.array([[0.0, 2.0]]), t=1.0).ids[0]  # 2 m in 1 s: a walk at 1 fps
+        assert (a == b) == same
+    assert Tracker(TrackerConfig(gate_speed=3.0)).gate(1.0) == 3.0
 
 
 def test_assign_never_lets_an_over_gate_pair_displace_a_gated_one():
