@@ -119,6 +119,11 @@ class SegmentationConfig:
     bg_box_pad: person boxes mark people for an online background (the seed's filled-in
         pixels, the pixels kept out of its samples) grown by this many pixels on each side
         (pixels at processing resolution).
+    bg_unseen_boxes: on an online camera whose person boxes are trusted (``bg_box_trust``),
+        foreground on pixels never yet seen as background (the seed's filled-in boxes,
+        trust 0) counts for detection only inside a person box of the frame: the filled-in
+        guess is wrong where a group keeps the floor hidden, and what differs from it away
+        from every person is not one. The model still learns from the whole blob.
     bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
         (0 = no inpainting: the first frame is the seed as it is).
     bg_ghost_min_edge: online models absorb ghosts at once: a foreground blob whose outline
@@ -173,6 +178,7 @@ class SegmentationConfig:
     bg_seed_inpaint: int = 5
     bg_box_pad: int = 2
     bg_box_trust: float = 0.7
+    bg_unseen_boxes: bool = True
     bg_ghost_min_edge: float = 12.0
     fg_threshold: float = 15.0
     noise_k: float = 2.5
@@ -212,6 +218,9 @@ class SegmentationConfig:
         _num(self, "bg_seed_inpaint", 0, 50, integer=True)
         _num(self, "bg_box_pad", 0, 100, integer=True)
         _num(self, "bg_box_trust", 0, 1)
+        if not isinstance(self.bg_unseen_boxes, bool):
+            raise ConfigError(f"SegmentationConfig.bg_unseen_boxes: expected a bool, got "
+                              f"{self.bg_unseen_boxes!r}")
         _num(self, "bg_ghost_min_edge", 0, 10000)
         if not isinstance(self.bg_adapt, bool):
             raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "

@@ -85,6 +85,7 @@ from .segmentation import (
     SegmentationError,
     Segmenter,
     clean_foreground,
+    components,
     make_segmenter,
     resize_labels,
 )
@@ -357,6 +358,9 @@ class Detector:
                                       min_width=pc.min_width, foot_margin=pc.foot_margin)[0]
                       for lab, cam in zip(labels, self.cameras, strict=True)]
         boxes = _BoxCache(self, small)
+        gone: list[np.ndarray | None] = [None] * len(labels)
+        if own and isinstance(self.segmenter, BackgroundSegmenter):
+            labels, gone = self._unseen_in_boxes(labels, boxes)
         learning = own and learn and isinstance(self.segmenter, BackgroundSegmenter)
         if learning:
             # a registered background learns the frame minus the people (selective update)
@@ -381,7 +385,7 @@ class Detector:
                 dets.sort(key=lambda d: -d.confidence)
             tm["cluster"] = _ms(t)
             if learning:
-                self._learn_online(small, labels, None, boxes)
+                self._learn_online(small, _with_unseen(labels, gone), None, boxes)
             tm["total"] = _ms(t_all)
             return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)),
                                    learning=self.learning())
@@ -444,7 +448,7 @@ class Detector:
         confirmed: set[tuple[int, int]] = set()
         dets = self._cluster(g, ids, labels, cc, feet, kept_masks=confirmed)
         if learning:
-            self._learn_online(small, labels, [
+            self._learn_online(small, _with_unseen(labels, gone), [
                 np.isin(lab, [k for v, k in confirmed if v == j]) & (lab > 0)
                 for j, lab in enumerate(labels)], boxes)
         tm["cluster"] = _ms(t)
@@ -452,6 +456,34 @@ class Detector:
         return DetectionResult(dets, tm, dict(zip(names, labels, strict=True)), switched,
                                dict(zip(names, feet, strict=True)) if feet else {},
                                self.learning())
+
+    def _unseen_in_boxes(self, labels: list[np.ndarray], boxes: _BoxCache
+                         ) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+        """``labels`` without the foreground on online views' pixels never yet seen as
+        background that no person box of the frame covers
+        (``segmentation.bg_unseen_boxes``, :meth:`BackgroundSegmenter.unseen_outside`);
+        blob pieces left smaller than ``segmentation.min_area`` go too. Also returns, per
+        view, the labels taken out (``None`` where none were)."""
+        seg = self.segmenter
+        assert isinstance(seg, BackgroundSegmenter)
+        out: list[np.ndarray] = []
+        gone: list[np.ndarray | None] = []
+        for lab, cam in zip(labels, self.cameras, strict=True):
+            drop = None
+            if seg.config.bg_unseen_boxes and seg.needs_people(cam.name) and \
+                    boxes.available():
+                drop = seg.unseen_outside(cam.name, boxes_mask(
+                    boxes.get(cam.name), lab.shape, margin=seg.config.bg_box_pad))
+            if drop is None or not (drop & (lab > 0)).any():
+                out.append(lab)
+                gone.append(None)
+                continue
+            kept = np.where(drop, 0, lab)
+            big = components(kept > 0, int(round(seg.config.min_area * lab.size))) > 0
+            kept = np.where(big, kept, 0).astype(np.int32)
+            out.append(kept)
+            gone.append(np.where(kept == 0, lab, 0).astype(np.int32))
+        return out, gone
 
     def _learn_online(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
                       confirmed: list[np.ndarray] | None, boxes: _BoxCache) -> None:
@@ -724,6 +756,20 @@ class _BoxCache:
 def _foot_args(feet: list[ViewFeet] | None, j: int) -> dict[str, dict[int, np.ndarray] | None]:
     """The cardboard's ``foot_floor`` / ``foot_rows`` arguments for view ``j``."""
     return foot_args(feet[j] if feet is not None else None)
+
+
+def _with_unseen(labels: list[np.ndarray], gone: list[np.ndarray | None]
+                 ) -> list[np.ndarray]:
+    """Per view, ``labels`` with the labels :meth:`Detector._unseen_in_boxes` took out
+    (``gone``) put back under new ids, so that the background learns from all of its
+    foreground, as it would without ``segmentation.bg_unseen_boxes``."""
+    out = []
+    for lab, g in zip(labels, gone, strict=True):
+        if g is not None:
+            back = (lab == 0) & (g > 0)
+            lab = np.where(back, g + int(lab.max()), lab).astype(np.int32)
+        out.append(lab)
+    return out
 
 
 def _without_cut_bottom(labels: np.ndarray) -> np.ndarray:

@@ -281,6 +281,22 @@ class BackgroundSegmenter:
         a = self.config.noise_smoothing
         self._box_cover[name] = fraction if old is None else (1 - a) * old + a * fraction
 
+    def unseen_outside(self, name: str, people: np.ndarray) -> np.ndarray | None:
+        """(H, W) bool: online camera ``name``'s pixels never yet seen as background (trust
+        0) that no person box covers (``people``: (H, W) bool, the frame's boxes), while
+        ``bg_unseen_boxes`` is on and its boxes are trusted (``bg_box_trust``); ``None``
+        when there are no such pixels (or the rule does not apply)."""
+        cfg = self.config
+        with self._lock:
+            trust = self._trust.get(name)
+            pm = np.asarray(people, bool)
+            if (not cfg.bg_unseen_boxes or name in self.fitted or trust is None
+                    or trust.shape != pm.shape      # a resized stream: not yet re-seen
+                    or self._box_cover.get(name, 0.0) < cfg.bg_box_trust):
+                return None
+            out = (trust == 0) & ~pm
+        return out if out.any() else None
+
     def needs_people(self, name: str) -> bool:
         """Whether camera ``name`` is online with pixels never seen yet (then the
         :class:`~dchm.pipeline.Detector` finds person boxes for :meth:`observe`)."""

@@ -234,3 +234,47 @@ def test_a_person_box_vouches_for_a_person_only_one_view_sees() -> None:
     assert len(found["box"]) == 1 and found["box"][0][2] == ["C1"]
     assert np.hypot(found["box"][0][0] - 2.0, found["box"][0][1] - 3.0) < 0.5
     assert found["box elsewhere"] == found["no box"] == found["box, same bar"] == []
+
+
+class _Boxes:
+    """A stand-in for the detector's per-frame person boxes."""
+
+    def __init__(self, boxes: dict[str, np.ndarray]) -> None:
+        self.boxes = boxes
+
+    def available(self) -> bool:
+        return True
+
+    def get(self, name: str) -> np.ndarray:
+        return self.boxes[name]
+
+
+def test_foreground_on_unseen_pixels_counts_only_inside_person_boxes() -> None:
+    from dchm.pipeline import _with_unseen
+
+    calib = _calibration()
+    seg = BackgroundSegmenter()
+    det = Detector(calib, segmenter=seg, depth=OracleDepth())
+    cams = det.cameras
+    hole = np.zeros((cams[0].height, cams[0].width), bool)
+    hole[10:40, 10:40] = True
+    for cam in cams:
+        img = np.full((cam.height, cam.width, 3), 90, np.uint8)
+        seg.seed(cam.name, img, hole if cam.name == "C1" else None)
+        seg.note_box_coverage(cam.name, 1.0)
+    labels = []
+    for cam in cams:
+        lab = np.zeros((cam.height, cam.width), np.int32)
+        lab[10:40, 10:40] = 1            # a remnant of the seed's fill on C1
+        lab[10:40, 50:60] = 2            # a person beside it, away from the fill
+        labels.append(lab)
+    boxes = _Boxes({c.name: np.zeros((0, 4), np.float32) for c in cams})
+    out, gone = det._unseen_in_boxes(labels, boxes)  # type: ignore[arg-type]
+    assert not (out[0] == 1).any() and (out[0] == 2).sum() == 300
+    assert np.array_equal(out[1], labels[1]) and gone[1] is None
+    back = _with_unseen(out, gone)
+    assert np.array_equal(back[0] > 0, labels[0] > 0) and np.array_equal(back[1], labels[1])
+    # a person box over the fill keeps what is inside it
+    boxes.boxes["C1"] = np.array([[10, 10, 24, 40]], np.float32)
+    out, _ = det._unseen_in_boxes(labels, boxes)  # type: ignore[arg-type]
+    assert (out[0] == 1).any() and not (out[0][:, 30:40] == 1).any()

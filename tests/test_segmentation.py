@@ -389,3 +389,32 @@ def test_seeded_at_full_size_then_fed_smaller_frames_keeps_the_seed() -> None:
         lab = seg.segment(f, "C1")
     assert (lab[10:30, 30:35] > 0).mean() > 0.9
     assert seg.background("C1", H // 2, W // 2).shape == (H // 2, W // 2, 3)
+
+
+def test_unseen_pixels_outside_every_person_box_once_the_boxes_are_trusted() -> None:
+    bg = _background()
+    first = bg.copy()
+    first[20:60, 40:60] = (200, 30, 200)          # a person in the first frame
+    hole = np.zeros((H, W), bool)
+    hole[15:65, 35:65] = True                     # their person box: filled in, unseen
+    seg = BackgroundSegmenter(SegmentationConfig(bg_box_trust=0.7, noise_smoothing=1.0))
+    seg.seed("C1", first, hole)
+    boxes = np.zeros((H, W), bool)
+    boxes[15:65, 35:50] = True                    # this frame's box covers the left part
+    assert seg.unseen_outside("C1", boxes) is None      # box recall not measured yet
+    seg.note_box_coverage("C1", 0.6)
+    assert seg.unseen_outside("C1", boxes) is None      # boxes not trusted
+    seg.note_box_coverage("C1", 0.95)
+    out = seg.unseen_outside("C1", boxes)
+    assert out is not None and np.array_equal(out, hole & ~boxes)
+    assert seg.unseen_outside("C1", hole) is None       # every unseen pixel in a box
+    assert seg.unseen_outside("C1", np.zeros((H // 2, W // 2), bool)) is None  # other size
+    off = BackgroundSegmenter(SegmentationConfig(bg_unseen_boxes=False))
+    off.seed("C1", first, hole)
+    off.note_box_coverage("C1", 1.0)
+    assert off.unseen_outside("C1", boxes) is None
+    fitted = BackgroundSegmenter().fit({"C1": bg})
+    fitted.note_box_coverage("C1", 1.0)
+    assert fitted.unseen_outside("C1", boxes) is None
+    with pytest.raises(ConfigError, match="bg_unseen_boxes"):
+        SegmentationConfig(bg_unseen_boxes=1)  # type: ignore[arg-type]
