@@ -124,6 +124,10 @@ class SegmentationConfig:
         trust 0) counts for detection only inside a person box of the frame: the filled-in
         guess is wrong where a group keeps the floor hidden, and what differs from it away
         from every person is not one. The model still learns from the whole blob.
+    bg_unseen_box_width: for that rule each box is narrowed to this fraction of its width
+        about its centre (unitless, (0, 1]; no ``bg_box_pad``): a person fills the middle of
+        their box, and the wrong guess differs from the frame over the whole box, which
+        made box-wide blobs and detections beside the person.
     bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
         (0 = no inpainting: the first frame is the seed as it is).
     bg_ghost_min_edge: online models absorb ghosts at once: a foreground blob whose outline
@@ -179,6 +183,7 @@ class SegmentationConfig:
     bg_box_pad: int = 2
     bg_box_trust: float = 0.7
     bg_unseen_boxes: bool = True
+    bg_unseen_box_width: float = 0.8
     bg_ghost_min_edge: float = 12.0
     fg_threshold: float = 15.0
     noise_k: float = 2.5
@@ -221,6 +226,7 @@ class SegmentationConfig:
         if not isinstance(self.bg_unseen_boxes, bool):
             raise ConfigError(f"SegmentationConfig.bg_unseen_boxes: expected a bool, got "
                               f"{self.bg_unseen_boxes!r}")
+        _num(self, "bg_unseen_box_width", 0, 1, lo_open=True)
         _num(self, "bg_ghost_min_edge", 0, 10000)
         if not isinstance(self.bg_adapt, bool):
             raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "

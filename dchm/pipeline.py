@@ -460,10 +460,11 @@ class Detector:
     def _unseen_in_boxes(self, labels: list[np.ndarray], boxes: _BoxCache
                          ) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
         """``labels`` without the foreground on online views' pixels never yet seen as
-        background that no person box of the frame covers
-        (``segmentation.bg_unseen_boxes``, :meth:`BackgroundSegmenter.unseen_outside`);
-        blob pieces left smaller than ``segmentation.min_area`` go too. Also returns, per
-        view, the labels taken out (``None`` where none were)."""
+        background that no person box of the frame covers (each narrowed to
+        ``segmentation.bg_unseen_box_width`` of its width; ``segmentation.bg_unseen_boxes``,
+        :meth:`BackgroundSegmenter.unseen_outside`); blob pieces left smaller than
+        ``segmentation.min_area`` go too. Also returns, per view, the labels taken out
+        (``None`` where none were)."""
         seg = self.segmenter
         assert isinstance(seg, BackgroundSegmenter)
         out: list[np.ndarray] = []
@@ -472,8 +473,8 @@ class Detector:
             drop = None
             if seg.config.bg_unseen_boxes and seg.needs_people(cam.name) and \
                     boxes.available():
-                drop = seg.unseen_outside(cam.name, boxes_mask(
-                    boxes.get(cam.name), lab.shape, margin=seg.config.bg_box_pad))
+                drop = seg.unseen_outside(cam.name, boxes_mask(_narrowed(
+                    boxes.get(cam.name), seg.config.bg_unseen_box_width), lab.shape))
             if drop is None or not (drop & (lab > 0)).any():
                 out.append(lab)
                 gone.append(None)
@@ -756,6 +757,15 @@ class _BoxCache:
 def _foot_args(feet: list[ViewFeet] | None, j: int) -> dict[str, dict[int, np.ndarray] | None]:
     """The cardboard's ``foot_floor`` / ``foot_rows`` arguments for view ``j``."""
     return foot_args(feet[j] if feet is not None else None)
+
+
+def _narrowed(boxes: np.ndarray, fraction: float) -> np.ndarray:
+    """(N, 4) ``x1, y1, x2, y2`` boxes narrowed to ``fraction`` of their width about their
+    centre (heights kept)."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4).copy()
+    cx, half = (b[:, 0] + b[:, 2]) / 2, (b[:, 2] - b[:, 0]) / 2 * fraction
+    b[:, 0], b[:, 2] = cx - half, cx + half
+    return b
 
 
 def _with_unseen(labels: list[np.ndarray], gone: list[np.ndarray | None]

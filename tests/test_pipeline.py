@@ -250,7 +250,7 @@ class _Boxes:
 
 
 def test_foreground_on_unseen_pixels_counts_only_inside_person_boxes() -> None:
-    from dchm.pipeline import _with_unseen
+    from dchm.pipeline import _narrowed, _with_unseen
 
     calib = _calibration()
     seg = BackgroundSegmenter()
@@ -274,7 +274,11 @@ def test_foreground_on_unseen_pixels_counts_only_inside_person_boxes() -> None:
     assert np.array_equal(out[1], labels[1]) and gone[1] is None
     back = _with_unseen(out, gone)
     assert np.array_equal(back[0] > 0, labels[0] > 0) and np.array_equal(back[1], labels[1])
-    # a person box over the fill keeps what is inside it
-    boxes.boxes["C1"] = np.array([[10, 10, 24, 40]], np.float32)
+    # a person box over the fill keeps what is inside its middle (bg_unseen_box_width)
+    boxes.boxes["C1"] = np.array([[10, 10, 30, 40]], np.float32)
     out, _ = det._unseen_in_boxes(labels, boxes)  # type: ignore[arg-type]
-    assert (out[0] == 1).any() and not (out[0][:, 30:40] == 1).any()
+    cols = np.nonzero((out[0] == 1).any(axis=0))[0]
+    assert cols.min() == 12 and cols.max() == 27    # 20 px wide -> 16 px, centred on 20
+    assert np.array_equal(_narrowed(np.array([[10, 0, 30, 5]]), 0.5), [[15, 0, 25, 5]])
+    with pytest.raises(ConfigError, match="bg_unseen_box_width"):
+        DetectorConfig.from_dict({"segmentation": {"bg_unseen_box_width": 0}})
