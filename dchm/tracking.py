@@ -77,7 +77,7 @@ class TrackerConfig:
         above this are refused too (1 = none refused; an unknown appearance counts as
         :data:`dchm.appearance.MISSING`, 0.5).
     appearance_alpha: weight of the newest descriptor in a track's running mean (0..1].
-    appearance_bins: hue and saturation bins of the descriptors' histograms: a descriptor
+    appearance_bins: hue and saturation bins (1..32) of the descriptors' histograms: a descriptor
         is blocks of ``appearance_bins ** 2`` cells, one per camera and height band
         (:func:`dchm.appearance.descriptors_for`), compared block by block.
     appearance_stride: the descriptors sample every this-many-th row and column of the
@@ -85,6 +85,8 @@ class TrackerConfig:
         crossing scenes and on Terrace as 1).
     reid_s: seconds a dropped confirmed track stays in the lost pool (0 = no re-id).
     reid_max_distance: largest appearance distance at which a lost track takes a detection.
+    max_lost: the lost pool keeps at most this many tracks, the most recently lost (memory
+        and time stay bounded however long ``reid_s`` is and however many people pass).
     recover_speed: second chance for a confirmed track this frame set's matching left
         without a detection (it is coasting): it takes a detection no track took when that
         lies within ``recover_speed * (seconds since its last detection) + gate_m / 2`` of
@@ -137,6 +139,7 @@ class TrackerConfig:
     appearance_stride: int = 2
     reid_s: float = 10.0
     reid_max_distance: float = 0.5
+    max_lost: int = 256
     recover_speed: float = 2.5
     recover_max_distance: float = 0.35
     appearance_isolation_m: float = 0.8
@@ -149,7 +152,7 @@ class TrackerConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"TrackerConfig.{name} must be a positive number, got {v!r}")
-        for name in ("min_hits", "max_missed"):
+        for name in ("min_hits", "max_missed", "max_lost"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {v!r}")
@@ -163,12 +166,14 @@ class TrackerConfig:
                 and 0 < self.appearance_alpha <= 1):
             raise ValueError("TrackerConfig.appearance_alpha must be in (0, 1], got "
                              f"{self.appearance_alpha!r}")
-        if not (isinstance(self.appearance_stride, int) and self.appearance_stride >= 1):
-            raise ValueError("TrackerConfig.appearance_stride must be an integer >= 1, got "
+        if not (isinstance(self.appearance_stride, int) and 1 <= self.appearance_stride <= 16):
+            raise ValueError("TrackerConfig.appearance_stride must be an integer in 1..16, got "
                              f"{self.appearance_stride!r}")
-        if not (isinstance(self.appearance_bins, int) and self.appearance_bins >= 1):
-            raise ValueError("TrackerConfig.appearance_bins must be an integer >= 1, got "
+        if not (isinstance(self.appearance_bins, int) and 1 <= self.appearance_bins <= 32):
+            raise ValueError("TrackerConfig.appearance_bins must be an integer in 1..32, got "
                              f"{self.appearance_bins!r}")
+        if self.max_lost > 10_000:
+            raise ValueError(f"TrackerConfig.max_lost must be at most 10000, got {self.max_lost}")
         if not (isinstance(self.coast_damping, (int, float)) and 0 < self.coast_damping <= 1):
             raise ValueError("TrackerConfig.coast_damping must be in (0, 1], got "
                              f"{self.coast_damping!r}")
@@ -544,7 +549,7 @@ class Tracker:
                 tr.lost_at = t
                 self.lost.append(tr)
         self.lost = [tr for tr in self.lost if tr.lost_at is not None
-                     and t - tr.lost_at <= c.reid_s]
+                     and t - tr.lost_at <= c.reid_s][-c.max_lost:]  # newest kept
         for tr in self.lost:
             if tr.lost_at != t:
                 tr.age += 1

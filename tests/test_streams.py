@@ -132,6 +132,12 @@ def test_resolve_sources_rules(tmp_path: Path) -> None:
         StreamOptions.from_dict({"stall_s": "soon"})
     with pytest.raises(StreamError, match="expected an object"):
         StreamOptions.from_dict(["newest"])  # type: ignore[arg-type]
+    # hostile tracker settings: a histogram of 10**10 cells, an unbounded lost pool
+    for bad, name in (({"appearance_bins": 100_000}, "appearance_bins"),
+                      ({"max_lost": 10**9}, "max_lost"), ({"gate_speed": -1}, "gate_speed"),
+                      ({"appearance_stride": 0}, "appearance_stride")):
+        with pytest.raises(StreamError, match=name):
+            StreamOptions.from_dict({"tracker": bad})
 
 
 # -- fake cameras: stall, drop out, come back ---------------------------------------------------

@@ -313,3 +313,14 @@ def test_a_split_detection_next_to_a_tracked_person_starts_no_track():
     tr.update(np.array([[0.0, 0.0]]), 0.0)
     tr.update(np.array([[0.1, 0.0], [1.5, 0.0]]), 0.5)  # someone else, farther
     assert len(tr.tracks) == 2
+
+
+def test_the_lost_pool_is_bounded():
+    rng = np.random.default_rng(8)
+    tr = Tracker(TrackerConfig(min_hits=1, max_missed=1, reid_s=1e6, max_lost=5))
+    for i in range(12):  # twelve people, each seen once and then never again
+        tr.update(np.array([[20.0 * i, 0.0]]), 2.0 * i, _colour(5 * i, rng))
+    tr.update(np.zeros((0, 2)), 30.0, np.zeros((0, D)))
+    assert len(tr.lost) == 5 and [t.id for t in tr.lost] == list(range(8, 13))
+    with pytest.raises(ValueError):
+        TrackerConfig(max_lost=0)
