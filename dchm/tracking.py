@@ -42,13 +42,13 @@ seconds (any origin); without it, frame sets are ``TrackerConfig.default_dt`` ap
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 __all__ = ["TrackerConfig", "Track", "TrackedPoint", "TrackUpdate", "Tracker", "assign",
-           "track_sequence"]
+           "assign_min_cost", "track_sequence"]
 
 
 @dataclass(frozen=True)
@@ -97,6 +97,11 @@ class TrackerConfig:
     appearance_isolation_m: a detection with another within this distance (metres) is
         matched as usual but does not update its track's appearance (their masks may hold
         each other's pixels); 0 = every matched detection updates it.
+    matching: how the first matching pairs tracks and detections: ``"min_cost"`` (a pair
+        is taken only for what it saves against leaving both alone, which costs the gate:
+        :func:`assign_min_cost`) or ``"max_pairs"`` (as many gated pairs as possible, then
+        the least total: :func:`assign`, the tracker before). ``max_pairs`` lets a track
+        jump to a stray detection so that a coasting track can take the one it should keep.
     birth_clearance_m: a detection no track took starts no new track when it lies within
         this distance (metres) of a detection a track took this frame set: the detector
         sometimes splits one person into two detections, and the second one would otherwise
@@ -109,16 +114,17 @@ class TrackerConfig:
     The motion defaults were chosen on two synthetic sites (seeds 20261217 and 20261218,
     4 cameras, 12 people, 40 frame sets 0.5 s apart) among gate 0.75 / 1.0 / 1.5 m,
     min_hits 1 / 2 / 3, max_missed 2 / 4 / 8, bridge 0 / 1 / 2 and accel_std 0.5 / 1 /
-    2 m/s^2. The appearance defaults (weight 1, isolation 0.8 m, recovery 2.5 m/s at
-    distance 0.35, re-id 10 s at 0.5) and bridge 2 were chosen on eight synthetic crossing
-    scenes (``dchm simulate --preset crossing``, seeds 1-8; the detector's defaults), mean
-    IDF1 77.0 -> 86.6, ID switches 9 -> 5 per scene (birth clearance 0.5 m: 87.0), and
-    then checked on EPFL Terrace frames (74.2 -> 82.7, 12 -> 6); a gate that shrinks for
-    frame sets close together and ``coast_damping`` helped Terrace and lost on the crossing
-    scenes, so they stay out. ``gate_speed`` 3 m/s (the gate widening for frame sets far
-    apart) changes nothing at 0.4 s and on Terrace, and lifts the crossing scenes tracked
-    every third frame set (1.2 s apart, a live site at about 1 fps) from MOTA 61.9 / IDF1
-    65.9 to 74.3 / 75.9.
+    2 m/s^2. The appearance defaults (isolation 0.8 m, recovery 2.5 m/s at distance 0.35,
+    re-id 10 s at 0.5), bridge 2, birth clearance 0.5 m, min-cost matching and appearance
+    weight 1.25 (among 1 / 1.25 / 1.5 / 2) were chosen on eight synthetic crossing scenes
+    (``dchm simulate --preset crossing``, seeds 1-8; the detector's defaults): mean IDF1
+    77.0 -> 89.3, ID switches 9 -> 4 per scene; then checked on EPFL Terrace frames (74.2
+    -> 92.1, 12 -> 3 switches) and on the crossing scenes at 1.2 s. A gate that shrinks for
+    frame sets close together, ``coast_damping``, a matching cascade (coasting tracks
+    choose last) and a lightness channel lost on the crossing scenes and stay out.
+    ``gate_speed`` 3 m/s (the gate widening for frame sets far apart) changes nothing at
+    0.4 s and on Terrace, and lifts the crossing scenes tracked every third frame set
+    (1.2 s apart, a live site at about 1 fps) from MOTA 61.9 / IDF1 65.9 to 74.3 / 75.9.
     ``docs/tracking.md`` has the table.
     """
 
@@ -132,7 +138,7 @@ class TrackerConfig:
     init_speed_std: float = 1.0
     max_speed: float = 4.0
     default_dt: float = 0.5
-    appearance_weight: float = 1.0
+    appearance_weight: float = 1.25
     appearance_gate: float = 1.0
     appearance_alpha: float = 0.2
     appearance_bins: int = 8
@@ -144,6 +150,7 @@ class TrackerConfig:
     recover_max_distance: float = 0.35
     appearance_isolation_m: float = 0.8
     birth_clearance_m: float = 0.5
+    matching: Literal["min_cost", "max_pairs"] = "min_cost"
     coast_damping: float = 1.0
 
     def __post_init__(self) -> None:
@@ -172,6 +179,9 @@ class TrackerConfig:
         if not (isinstance(self.appearance_bins, int) and 1 <= self.appearance_bins <= 32):
             raise ValueError("TrackerConfig.appearance_bins must be an integer in 1..32, got "
                              f"{self.appearance_bins!r}")
+        if self.matching not in ("min_cost", "max_pairs"):
+            raise ValueError("TrackerConfig.matching must be 'min_cost' or 'max_pairs', got "
+                             f"{self.matching!r}")
         if self.max_lost > 10_000:
             raise ValueError(f"TrackerConfig.max_lost must be at most 10000, got {self.max_lost}")
         if not (isinstance(self.coast_damping, (int, float)) and 0 < self.coast_damping <= 1):
@@ -287,6 +297,34 @@ class TrackUpdate:
 
     ids: np.ndarray
     tracks: list[TrackedPoint] = field(default_factory=list)
+
+
+def assign_min_cost(cost: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian assignment of rows to columns that leaves a row or a column alone when
+    that is cheaper: each unmatched row and each unmatched column costs ``gate / 2``, so a
+    pair is taken only for what it saves (``gate - cost``), and never over the gate.
+
+    Unlike :func:`assign` (as many gated pairs as possible, then the least total), two far
+    pairs are not preferred to one near pair: a track does not jump to a stray detection
+    1.2 m away so that a coasting track can take the detection it should have kept.
+    cost: (T, D) metres (``inf`` = refused). Returns ``(rows, cols)`` int arrays.
+    """
+    cost = np.asarray(cost, np.float64)
+    t_n, d_n = cost.shape if cost.ndim == 2 else (0, 0)
+    if cost.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    big = gate * 1e3 + 1.0
+    c = np.where(np.isfinite(cost) & (cost <= gate), cost, big)
+    aug = np.full((t_n + d_n, d_n + t_n), big)
+    aug[:t_n, :d_n] = c
+    aug[:t_n, d_n:][np.diag_indices(t_n)] = gate / 2
+    aug[t_n:, :d_n][np.diag_indices(d_n)] = gate / 2
+    aug[t_n:, d_n:] = 0.0
+    r, k = linear_sum_assignment(aug)
+    ok = (r < t_n) & (k < d_n)
+    r, k = r[ok], k[ok]
+    ok = c[r, k] <= gate
+    return r[ok].astype(np.int64), k[ok].astype(np.int64)
 
 
 def assign(cost: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
@@ -431,6 +469,12 @@ class Tracker:
         self.lost = [tr for tr in self.lost if id(tr) not in taken]
         return out
 
+    def _match(self, cost: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
+        """The first matching of tracks (rows of ``cost``) and detections (``matching``)."""
+        if self.config.matching == "min_cost":
+            return assign_min_cost(cost, limit)
+        return assign(cost, limit)
+
     def gate(self, dt: float) -> float:
         """The matching gate for a frame set ``dt`` seconds after the previous one, metres:
         ``max(gate_m, gate_speed * dt)``."""
@@ -512,7 +556,7 @@ class Tracker:
             limit = gate + c.appearance_weight
         else:
             limit = gate
-        rows, cols = assign(cost, limit)
+        rows, cols = self._match(cost, limit)
         det_track = np.full(len(z), -1, np.int64)
         pairs = [(r, k, "matched", 1.0 - float(cost[r, k]) / limit)
                  for r, k in zip(rows.tolist(), cols.tolist(), strict=True)]

@@ -324,3 +324,22 @@ def test_the_lost_pool_is_bounded():
     assert len(tr.lost) == 5 and [t.id for t in tr.lost] == list(range(8, 13))
     with pytest.raises(ValueError):
         TrackerConfig(max_lost=0)
+
+
+def test_min_cost_matching_does_not_trade_one_near_pair_for_two_far_ones():
+    from dchm.tracking import assign_min_cost
+
+    # track A is 0.2 m from the person's detection and 1.3 m from a stray one; track B
+    # (coasting) is 0.6 m from the person's detection and too far from the stray one
+    cost = np.array([[0.2, 1.3], [0.6, np.inf]])
+    r, k = assign(cost, 1.5)  # as many pairs as possible: A jumps to the stray detection
+    assert sorted(zip(r.tolist(), k.tolist())) == [(0, 1), (1, 0)]
+    r, k = assign_min_cost(cost, 1.5)  # 0.2 + 1.5 (two left alone) < 1.3 + 0.6
+    assert list(zip(r.tolist(), k.tolist())) == [(0, 0)]
+    # a pair is taken whenever it saves something, and never over the gate
+    r, k = assign_min_cost(np.array([[1.4, 0.3], [0.2, 1.6]]), 1.5)
+    assert sorted(zip(r.tolist(), k.tolist())) == [(0, 1), (1, 0)]
+    assert assign_min_cost(np.array([[1.6]]), 1.5)[0].size == 0
+    assert assign_min_cost(np.zeros((0, 3)), 1.5)[0].size == 0
+    with pytest.raises(ValueError, match="matching"):
+        TrackerConfig(matching="greedy")  # type: ignore[arg-type]
