@@ -253,7 +253,7 @@ def switch_picture(ds: Dataset, frames: list[int], events: object, out: Path, na
             ax = ax_row[k]
             ax.axis("off")
             if person is None:
-                ax.set_title("(a new track: nobody held it)", fontsize=7)
+                ax.set_title("(no one else held this id)", fontsize=7)
                 continue
             gt = ds.ground_truth(f)
             where = np.flatnonzero(gt.person_ids == person)
