@@ -333,12 +333,12 @@ def test_min_cost_matching_does_not_trade_one_near_pair_for_two_far_ones():
     # (coasting) is 0.6 m from the person's detection and too far from the stray one
     cost = np.array([[0.2, 1.3], [0.6, np.inf]])
     r, k = assign(cost, 1.5)  # as many pairs as possible: A jumps to the stray detection
-    assert sorted(zip(r.tolist(), k.tolist())) == [(0, 1), (1, 0)]
+    assert sorted(zip(r.tolist(), k.tolist(), strict=True)) == [(0, 1), (1, 0)]
     r, k = assign_min_cost(cost, 1.5)  # 0.2 + 1.5 (two left alone) < 1.3 + 0.6
-    assert list(zip(r.tolist(), k.tolist())) == [(0, 0)]
+    assert list(zip(r.tolist(), k.tolist(), strict=True)) == [(0, 0)]
     # a pair is taken whenever it saves something, and never over the gate
     r, k = assign_min_cost(np.array([[1.4, 0.3], [0.2, 1.6]]), 1.5)
-    assert sorted(zip(r.tolist(), k.tolist())) == [(0, 1), (1, 0)]
+    assert sorted(zip(r.tolist(), k.tolist(), strict=True)) == [(0, 1), (1, 0)]
     assert assign_min_cost(np.array([[1.6]]), 1.5)[0].size == 0
     assert assign_min_cost(np.zeros((0, 3)), 1.5)[0].size == 0
     with pytest.raises(ValueError, match="matching"):
