@@ -52,7 +52,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from dchm.datasets import Dataset  # noqa: E402
-from dchm.tracking import TrackerConfig, TrackUpdate, track_sequence  # noqa: E402
+from dchm.tracking import Tracker, TrackerConfig, TrackUpdate, track_sequence  # noqa: E402
 
 log = logging.getLogger("bench.tracking")
 TERRACE = REPO.parent / "shared" / "data" / "terrace-dev"
@@ -88,11 +88,10 @@ def mot_summary(ds: Dataset, frames: list[int], ups: list[TrackUpdate],
     return out
 
 
-def _describing_backend(model: object, stride: int) -> object:
+def _describing_backend(model: object, tracker: Tracker) -> object:
     """A :class:`service.replay.LocalBackend` that also keeps, per frame, the appearance
-    descriptors (:func:`dchm.appearance.descriptors_for`, one block per camera) of its
-    detections, in their order, from the masks the detector segmented."""
-    from dchm.appearance import descriptors_for
+    descriptors (:meth:`Tracker.describe`: as ``tracker``'s settings want them, one block
+    per camera) of its detections, in their order, from the masks the detector segmented."""
     from service.detection import detect_parts
     from service.forms import Parts
     from service.replay import LocalBackend, frame_files
@@ -100,7 +99,7 @@ def _describing_backend(model: object, stride: int) -> object:
     class Describing(LocalBackend):
         def __init__(self, model: object) -> None:
             super().__init__(model)
-            self.descriptors: dict[int, np.ndarray] = {}
+            self.descriptors: dict[int, np.ndarray | None] = {}
             self.describe_s = 0.0
             self.people = 0
 
@@ -114,9 +113,8 @@ def _describing_backend(model: object, stride: int) -> object:
             self.last_masks = dict(res.masks) or None
             images = ds.load_frame(frame).images
             t1 = time.perf_counter()  # the descriptors alone, not reading the images
-            self.descriptors[frame] = descriptors_for(res.detections, res.masks, images,
-                                                      cameras=ds.calibration.names,
-                                                      stride=stride)
+            self.descriptors[frame] = tracker.describe(res.detections, res.masks, images,
+                                                       ds.calibration.names)
             self.describe_s += time.perf_counter() - t1
             self.people += len(res.detections)
             return [d.to_dict() for d in res.detections], {**res.timings_ms, "total": total}
@@ -124,17 +122,18 @@ def _describing_backend(model: object, stride: int) -> object:
     return Describing(model)
 
 
-def detect_frames(ds: Dataset, frames: list[int], scene_id: str, stride: int = 2
-                  ) -> tuple[list[np.ndarray], list[np.ndarray], float]:
+def detect_frames(ds: Dataset, frames: list[int], scene_id: str, config: TrackerConfig
+                  ) -> tuple[list[np.ndarray], list[np.ndarray | None], float]:
     """The detector's defaults through the replay path: per frame the (N, 2) positions and
-    the (N, D) appearance descriptors, and the seconds it took."""
+    the (N, D) appearance descriptors ``config`` wants (``None`` when it uses none), and the
+    seconds it took."""
     from service.core.config import find_shipped_model
     from service.replay import ReplayOptions, batch_background, replay
     from service.runtime import load_model
 
     path = find_shipped_model()
     model = load_model(path) if path is not None else None
-    backend = _describing_backend(model, stride)
+    backend = _describing_backend(model, Tracker(config))
     everything = ds.split("all")
     # Replay the prefix of the dataset's frames that holds the wanted ones.
     opts = ReplayOptions(split="all", scene_id=scene_id, progress=False,
@@ -144,8 +143,7 @@ def detect_frames(ds: Dataset, frames: list[int], scene_id: str, stride: int = 2
     res = replay(ds, backend, opts)  # type: ignore[arg-type]
     secs = time.perf_counter() - t0
     got = backend.descriptors  # type: ignore[attr-defined]
-    width = 64 * 3 * len(ds.calibration.names)
-    descs = [got.get(f, np.zeros((0, width), np.float32)) for f in frames]
+    descs = [got.get(f) for f in frames]
     ms = 1000 * backend.describe_s / len(frames)  # type: ignore[attr-defined]
     print(f"  appearance descriptors: {ms:.1f} ms per frame set "
           f"({backend.people / len(frames):.1f} people per set)")  # type: ignore[attr-defined]
@@ -275,15 +273,16 @@ def switch_picture(ds: Dataset, frames: list[int], events: object, out: Path, na
 def run_site(name: str, ds: Dataset, frames: list[int], times: list[float],
              threshold: float, score: list[int] | None = None,
              config: TrackerConfig | None = None, out: Path | None = None
-             ) -> tuple[list[np.ndarray], list[np.ndarray], dict[str, dict[str, float]]]:
+             ) -> tuple[list[np.ndarray], list[np.ndarray | None], dict[str, dict[str, float]]]:
     """Track over ``frames``; score on ``score`` (default all of them). Returns the
     detections, their descriptors and each row's metrics."""
     print(f"\n## {name}: {len(frames)} frame sets, cameras {ds.calibration.names}")
     cfg = config or TrackerConfig()
-    dets, descs, secs = detect_frames(ds, frames, scene_id=name, stride=cfg.appearance_stride)
+    dets, descs, secs = detect_frames(ds, frames, scene_id=name, config=cfg)
     print(f"  detection: {secs:.1f} s for {len(frames)} frame sets")
     gts = [ds.ground_truth(f).positions for f in frames]
-    rows: list[tuple[str, list[np.ndarray], TrackerConfig, list[np.ndarray] | None]] = [
+    rows: list[tuple[str, list[np.ndarray], TrackerConfig,
+                     list[np.ndarray | None] | None]] = [
         ("defaults (appearance)", dets, cfg, descs),
         ("position only", dets, TrackerConfig.position_only(), None),
         ("tracker alone (GT positions)", gts, cfg, None),
@@ -317,7 +316,7 @@ def run_site(name: str, ds: Dataset, frames: list[int], times: list[float],
 
 
 def stream_site(ds: Dataset, frames: list[int], replay_dets: list[np.ndarray],
-                replay_descs: list[np.ndarray], times: list[float], threshold: float,
+                replay_descs: list[np.ndarray | None], times: list[float], threshold: float,
                 fps: float, config: TrackerConfig) -> None:
     """The site as lossless videos through ``dchm run`` (the stream path, its own tracker
     and descriptors): are its detections and track ids those of the replay's?"""

@@ -7,7 +7,7 @@ A synthetic site (``dchm simulate``'s generator, Wildtrack layout, ``--people`` 
 run through :class:`dchm.Detector` (background from the scene's empty frames, the shipped
 depth model when there is one) once, keeping each frame set's detections, masks and
 images. Then, ``--rounds`` times over those frame sets, it times what a stream does after
-the detector: :func:`dchm.appearance.descriptors_for` (one block per camera) and
+the detector: :meth:`dchm.tracking.Tracker.describe` (one block per camera) and
 :meth:`dchm.tracking.Tracker.update` with the default :class:`~dchm.tracking.TrackerConfig`,
 beside the position-only tracker. Prints the median ms per frame set of each, the
 detector's own median time for scale, and whether descriptors + tracker stay within the
@@ -40,7 +40,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from dchm import Detector
-    from dchm.appearance import descriptors_for
     from dchm.datasets import Dataset
     from dchm.simulation import SceneConfig, write_scene
     from dchm.tracking import Tracker, TrackerConfig
@@ -69,8 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         for i, (res, images) in enumerate(sets):
             pos = np.array([[d.x, d.y] for d in res.detections]).reshape(-1, 2)
             t0 = time.perf_counter()
-            desc = descriptors_for(res.detections, res.masks, images, cameras=names,
-                                   stride=tracker.config.appearance_stride)
+            desc = tracker.describe(res.detections, res.masks, images, names)
             t1 = time.perf_counter()
             tracker.update(pos, 0.5 * i, desc)
             t2 = time.perf_counter()
@@ -85,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{people:.1f} detections per frame set, {len(sets)} frame sets x {args.rounds} rounds")
     print("| step | median ms / frame set |\n| --- | ---: |")
     print(f"| detector (Detector.detect, for scale) | {np.median(det_ms):.1f} |")
-    print(f"| appearance descriptors (descriptors_for, per camera) | {d:.2f} |")
+    print(f"| appearance descriptors (Tracker.describe, per camera) | {d:.2f} |")
     print(f"| tracker, defaults (appearance) | {t:.2f} |")
     print(f"| tracker, position only | {p:.2f} |")
     print(f"| tracking total (descriptors + tracker) | {total:.2f} |")

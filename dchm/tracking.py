@@ -59,7 +59,7 @@ class TrackerConfig:
         may be assigned to it.
     gate_speed: the gate widens for frame sets far apart: ``max(gate_m, gate_speed * dt)``
         for a frame set ``dt`` seconds after the previous one, m/s (0 = ``gate_m``
-        always). At 2.5 fps and faster it is ``gate_m``; at 1 fps, 2.5 m.
+        always). At 3 m/s: ``gate_m`` at 2 fps and faster, 3 m at 1 fps.
     min_hits: birth rule; hits in a row that confirm a tentative track (1 = at once).
     max_missed: death rule; frame sets in a row without a detection after which a
         confirmed track is dropped.
@@ -480,6 +480,21 @@ class Tracker:
         ``max(gate_m, gate_speed * dt)``."""
         return max(self.config.gate_m, self.config.gate_speed * dt)
 
+    def describe(self, detections: Any, masks: Any, images: Any, cameras: Any
+                 ) -> np.ndarray | None:
+        """The descriptors :meth:`update` takes, as this tracker's settings want them:
+        :func:`dchm.appearance.descriptors_for` with one block per camera of ``cameras``
+        (the site's names, in a fixed order), ``appearance_bins`` and
+        ``appearance_stride``; ``None`` when the tracker does not use appearance.
+        detections / masks / images: as :func:`~dchm.appearance.descriptors_for` takes them."""
+        if not self.uses_appearance:
+            return None
+        from .appearance import descriptors_for
+
+        c = self.config
+        return descriptors_for(detections, masks, images, bins=c.appearance_bins,
+                               cameras=list(cameras), stride=c.appearance_stride)
+
     @property
     def uses_appearance(self) -> bool:
         """Whether descriptors given to :meth:`update` are used (appearance in the cost,
@@ -542,7 +557,7 @@ class Tracker:
         # Detections with a neighbour closer than appearance_isolation_m may carry a
         # neighbour's pixels (their masks touch): they are matched but not remembered.
         crowded = np.zeros(len(z), bool)
-        if len(z) > 1 and c.appearance_isolation_m > 0:
+        if desc is not None and len(z) > 1 and c.appearance_isolation_m > 0:
             dd = np.linalg.norm(z[:, None, :] - z[None, :, :], axis=2)
             np.fill_diagonal(dd, np.inf)
             crowded = dd.min(axis=1) < c.appearance_isolation_m
@@ -646,9 +661,10 @@ class Tracker:
 
 def track_sequence(frames: list[np.ndarray], times: list[float] | None = None,
                    config: TrackerConfig | None = None,
-                   descriptors: list[np.ndarray] | None = None) -> list[TrackUpdate]:
+                   descriptors: list[np.ndarray | None] | None = None) -> list[TrackUpdate]:
     """Track a whole sequence: ``frames[i]`` (N_i, 2) metres at ``times[i]`` seconds, with
-    ``descriptors[i]`` (N_i, D) appearance descriptors when given."""
+    ``descriptors[i]`` (N_i, D) appearance descriptors when given (``None`` items: none for
+    that frame set)."""
     tracker = Tracker(config)
     ts: list[float | None] = list(times) if times is not None else [None] * len(frames)
     if len(ts) != len(frames):

@@ -826,16 +826,10 @@ class StreamSession:
         """The detections' appearance descriptors (one block per camera of the scene, from
         the detector's own masks) when the tracker uses them, else ``None``; their time
         goes in ``timings["appearance"]``."""
-        if not self.tracker.uses_appearance:
-            return None
-        from dchm.appearance import descriptors_for
-
         t0 = time.perf_counter()
-        desc = descriptors_for(detections, masks, images,
-                               cameras=list(self.scene.calibration.names),
-                               bins=self.tracker.config.appearance_bins,
-                               stride=self.tracker.config.appearance_stride)
-        timings["appearance"] = round((time.perf_counter() - t0) * 1000.0, 3)
+        desc = self.tracker.describe(detections, masks, images, self.scene.calibration.names)
+        if desc is not None:
+            timings["appearance"] = round((time.perf_counter() - t0) * 1000.0, 3)
         return desc
 
     def _detect(self, fs: FrameSetInput) -> tuple[list[tuple[float, float, float, list[str]]],

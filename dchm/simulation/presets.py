@@ -28,7 +28,7 @@ from .config import SceneConfig, SimulationError
 
 __all__ = ["COLD_START", "COLD_START_TINY", "CROSSING", "CROSSING_TINY", "PRESETS",
            "cold_start_scene_config", "cold_start_tiny_config", "crossing_scene_config",
-           "preset_config"]
+           "crossing_tiny_config", "preset_config"]
 
 #: The cold-start bench scene: 4 cameras, 12 people (4 standing), 40 frame sets (20 s),
 #: 480 x 270.
