@@ -58,6 +58,26 @@ def _rows(a: np.ndarray, name: str) -> np.ndarray:
     return arr[:, :4]
 
 
+def _prepare(gt: np.ndarray, hyp: np.ndarray, frames: Iterable[int] | None,
+             threshold: float) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Checked ``(gt rows, hyp rows, frames scored)``: the given frames in order, or every
+    frame of either, sorted."""
+    if not threshold > 0:
+        raise ValueError(f"threshold must be positive metres, got {threshold!r}")
+    g, h = _rows(gt, "gt"), _rows(hyp, "hyp")
+    order = sorted(set(g[:, 0].astype(int)) | set(h[:, 0].astype(int))) if frames is None \
+        else [int(f) for f in frames]
+    return g, h, order
+
+
+def _frame(g: np.ndarray, h: np.ndarray, f: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame ``f``'s gt rows, hyp rows and their (G, H) distances, metres."""
+    gf, hf = g[g[:, 0] == f], h[h[:, 0] == f]
+    d = np.linalg.norm(gf[:, None, 2:4] - hf[None, :, 2:4], axis=2) if len(gf) and \
+        len(hf) else np.zeros((len(gf), len(hf)))
+    return gf, hf, d
+
+
 def evaluate_mot(gt: np.ndarray, hyp: np.ndarray, frames: Iterable[int] | None = None,
                  threshold: float = DEFAULT_MOT_THRESHOLD) -> MotResult:
     """CLEAR-MOT scores of hypothesis tracks against ground truth.
@@ -66,19 +86,13 @@ def evaluate_mot(gt: np.ndarray, hyp: np.ndarray, frames: Iterable[int] | None =
     order (default: every frame of either, sorted); a scored frame without rows counts
     its misses / false positives. threshold: metres.
     """
-    if not threshold > 0:
-        raise ValueError(f"threshold must be positive metres, got {threshold!r}")
-    g, h = _rows(gt, "gt"), _rows(hyp, "hyp")
-    order = sorted(set(g[:, 0].astype(int)) | set(h[:, 0].astype(int))) if frames is None \
-        else [int(f) for f in frames]
+    g, h, order = _prepare(gt, hyp, frames, threshold)
     last: dict[int, int] = {}  # person id -> the track id it was last matched to
     tp = fp = fn = switches = 0
     dist_sum = 0.0
     for f in order:
-        gf, hf = g[g[:, 0] == f], h[h[:, 0] == f]
+        gf, hf, d = _frame(g, h, f)
         gids, hids = gf[:, 1].astype(int), hf[:, 1].astype(int)
-        d = np.linalg.norm(gf[:, None, 2:4] - hf[None, :, 2:4], axis=2) if len(gf) and \
-            len(hf) else np.zeros((len(gf), len(hf)))
         free_g = np.ones(len(gf), bool)
         free_h = np.ones(len(hf), bool)
         # A person still near the track they were last matched to keeps it.
@@ -141,20 +155,14 @@ def evaluate_hota(gt: np.ndarray, hyp: np.ndarray, frames: Iterable[int] | None 
     """
     from scipy.optimize import linear_sum_assignment
 
-    if not threshold > 0:
-        raise ValueError(f"threshold must be positive metres, got {threshold!r}")
-    g, h = _rows(gt, "gt"), _rows(hyp, "hyp")
-    order = sorted(set(g[:, 0].astype(int)) | set(h[:, 0].astype(int))) if frames is None \
-        else [int(f) for f in frames]
+    g, h, order = _prepare(gt, hyp, frames, threshold)
     gid = {int(v): i for i, v in enumerate(np.unique(g[:, 1]))}
     hid = {int(v): i for i, v in enumerate(np.unique(h[:, 1]))}
     per: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for f in order:
-        gf, hf = g[g[:, 0] == f], h[h[:, 0] == f]
+        gf, hf, d = _frame(g, h, f)
         gi = np.array([gid[int(v)] for v in gf[:, 1]], np.int64)
         hi = np.array([hid[int(v)] for v in hf[:, 1]], np.int64)
-        d = np.linalg.norm(gf[:, None, 2:4] - hf[None, :, 2:4], axis=2) if len(gf) and \
-            len(hf) else np.zeros((len(gf), len(hf)))
         per.append((gi, hi, np.clip(1.0 - d / threshold, 0.0, 1.0)))
     ng, nh = len(gid), len(hid)
     potential = np.zeros((ng, nh))
