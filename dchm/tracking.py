@@ -94,6 +94,13 @@ class TrackerConfig:
         ``recover_max_distance``); m/s, 0 = off. A person the detector lost for a few frame
         sets while they turned or stopped keeps their id instead of getting a new one.
     recover_max_distance: largest appearance distance of such a recovery.
+    recover_distinct_ratio, recover_distinct_distance: a recovery also takes a detection
+        up to ``recover_distinct_distance`` away in appearance when that distance is at most
+        ``recover_distinct_ratio`` times the detection's distance to every other confirmed
+        track: the detection is unlike everyone else, so it is this person seen from a new
+        side, not a look-alike (a ratio test, as in descriptor matching; ratio 0 = off).
+        A person who turned while missed often comes back at 0.35-0.45 from their track and
+        at 0.9 or more from everyone else.
     appearance_isolation_m: a detection with another within this distance (metres) is
         matched as usual but does not update its track's appearance (their masks may hold
         each other's pixels); 0 = every matched detection updates it.
@@ -148,6 +155,8 @@ class TrackerConfig:
     max_lost: int = 256
     recover_speed: float = 2.5
     recover_max_distance: float = 0.35
+    recover_distinct_ratio: float = 0.6
+    recover_distinct_distance: float = 0.6
     appearance_isolation_m: float = 0.8
     birth_clearance_m: float = 0.5
     matching: Literal["min_cost", "max_pairs"] = "min_cost"
@@ -165,7 +174,8 @@ class TrackerConfig:
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {v!r}")
         for name in ("appearance_weight", "appearance_gate", "reid_s", "reid_max_distance",
                      "recover_speed", "recover_max_distance", "appearance_isolation_m",
-                     "gate_speed", "birth_clearance_m"):
+                     "gate_speed", "birth_clearance_m", "recover_distinct_ratio",
+                     "recover_distinct_distance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackerConfig.{name} must be a number >= 0, got {v!r}")
@@ -519,11 +529,30 @@ class Tracker:
         reach = np.array([c.recover_speed * max(t - tr.last_seen, dt) + c.gate_m / 2
                           for tr in tracks])
         far = np.linalg.norm(last[:, None, :] - z[cols][None, :, :], axis=2)
-        ok = (far <= reach[:, None]) & (app <= c.recover_max_distance)
-        r, k = assign(np.where(ok, app, np.inf), c.recover_max_distance)
+        limit = np.full(app.shape, c.recover_max_distance)
+        if c.recover_distinct_ratio > 0 and c.recover_distinct_distance > c.recover_max_distance:
+            others = self._others_distance(tracks, desc[cols])
+            distinct = app <= c.recover_distinct_ratio * others
+            limit = np.where(distinct, c.recover_distinct_distance, limit)
+        ok = (far <= reach[:, None]) & (app <= limit)
+        r, k = assign(np.where(ok, app, np.inf), float(limit.max()))
         return [(rows[a], cols[b], "recovered",
-                 1.0 - float(app[a, b]) / max(c.recover_max_distance, 1e-9))
+                 1.0 - float(app[a, b]) / max(float(limit[a, b]), 1e-9))
                 for a, b in zip(r.tolist(), k.tolist(), strict=True)]
+
+    def _others_distance(self, tracks: list[Track], desc: np.ndarray) -> np.ndarray:
+        """(T, N): for each of ``tracks`` and each descriptor, the smallest appearance
+        distance of that descriptor to any *other* confirmed track (1 when there is none)."""
+        conf = [tr for tr in self.tracks if tr.confirmed]
+        n = len(desc)
+        if len(conf) < 2:
+            return np.ones((len(tracks), n))
+        every = self._appearance_cost(conf, desc)  # (C, N)
+        order = np.argsort(every, axis=0, kind="stable")
+        best, second = every[order[0], np.arange(n)], every[order[1], np.arange(n)]
+        where = {id(tr): i for i, tr in enumerate(conf)}
+        own = np.array([where.get(id(tr), -1) for tr in tracks])
+        return np.where(own[:, None] == order[0][None, :], second[None, :], best[None, :])
 
     def update(self, positions: np.ndarray, t: float | None = None,
                descriptors: np.ndarray | None = None) -> TrackUpdate:

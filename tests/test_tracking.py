@@ -273,6 +273,61 @@ def test_a_coasting_track_recovers_a_detection_that_looks_like_it():
     assert back != first
 
 
+def _mixed(w: float, a: int, b: int) -> np.ndarray:
+    """(1, D) descriptor: share ``w`` of colour cell ``a`` and ``1 - w`` of ``b`` in every
+    band (a person seen from a side whose colours are partly new)."""
+    d = np.zeros((1, 3, 64), np.float32)
+    d[:, :, a], d[:, :, b] = w, 1.0 - w
+    return d.reshape(1, D)
+
+
+def _turn_and_back_seen_anew(cfg: TrackerConfig, pink: bool) -> tuple[int, int, float, float]:
+    """As :func:`_turn_and_back`, but red comes back 64 % red and 36 % pink (cell 1): about
+    0.45 from their track, above ``recover_max_distance``. With ``pink``, a pink person
+    stands 3 m the other side throughout. Returns (id before, id after, the comeback's
+    appearance distance to red's track, and to the nearest other track)."""
+    rng = np.random.default_rng(5)
+    tr = Tracker(cfg)
+    others = [np.array([0.0, 3.0])] + ([np.array([0.0, -3.0])] if pink else [])
+    cols = [5] + ([1] if pink else [])
+
+    def looks(n_red: int) -> np.ndarray:
+        return np.concatenate([_colour(0, rng)] * n_red + [_colour(c, rng) for c in cols])
+
+    first = -1
+    for i in range(6):
+        out = tr.update(np.array([[0.6 * i, 0.0], *others]), 0.5 * i, looks(1))
+        first = int(out.ids[0])
+    for i in range(6, 9):
+        tr.update(np.array(others), 0.5 * i, looks(0))
+    back = _mixed(0.64, 0, 1)
+    red = next(t for t in tr.tracks if t.id == first)
+    rest = [t for t in tr.tracks if t.id != first and t.confirmed]
+    d_red = tr._appearance_cost([red], back)[0, 0]
+    d_other = tr._appearance_cost(rest, back).min()
+    out = tr.update(np.array([[2.4, 0.3], *others]), 4.5,
+                    np.concatenate([back] + [_colour(c, rng) for c in cols]))
+    return first, int(out.ids[0]), float(d_red), float(d_other)
+
+
+def test_a_comeback_unlike_everyone_else_is_recovered_at_a_looser_distance():
+    cfg = TrackerConfig(min_hits=1, reid_s=0.0)
+    first, back, d_red, d_other = _turn_and_back_seen_anew(cfg, pink=False)
+    assert cfg.recover_max_distance < d_red < cfg.recover_distinct_distance
+    assert d_red <= cfg.recover_distinct_ratio * d_other
+    assert back == first
+    off = TrackerConfig(min_hits=1, reid_s=0.0, recover_distinct_ratio=0.0)
+    first, back, *_ = _turn_and_back_seen_anew(off, pink=False)
+    assert back != first  # only the strict distance: a new id
+
+
+def test_a_comeback_that_also_looks_like_someone_else_needs_the_strict_distance():
+    cfg = TrackerConfig(min_hits=1, reid_s=0.0)
+    first, back, d_red, d_other = _turn_and_back_seen_anew(cfg, pink=True)
+    assert d_red > cfg.recover_distinct_ratio * d_other  # pink is close enough to doubt
+    assert back != first
+
+
 def test_crowded_detections_do_not_update_the_track_appearance():
     rng = np.random.default_rng(6)
     red, blue = _colour(0, rng), _colour(5, rng)
