@@ -136,6 +136,13 @@ class SegmentationConfig:
         :func:`dchm.segmentation.ghost_labels`) is floor the model still holds a departed
         person on, changed light or a wrong guess; its pixels are learned from this frame
         at once (0 = off: such blobs then fade over ``bg_max_masked`` samples).
+    bg_ghost_before_detection: such ghost blobs of online cameras are also left out of the
+        frame set's own detections, not only learned after them (the background still
+        absorbs them). Cold starts, shipped ONNX: terrace-dev test split 83.4 -> 84.1 (first
+        10 frame sets 80.0 -> 78.6, one error more), all 290 frames online 87.4 (the same),
+        the synthetic cold-start preset 68.9 -> 69.8 (first 10: 54.6 -> 58.0), the synthetic
+        bench scene online 38.8 -> 41.3; batch rows cannot change (registered backgrounds
+        have no ghosts test).
     fg_threshold: colour distance ``|I - B|`` (RGB, 0-255 units, after gain correction)
         above which a pixel is a foreground candidate.
     noise_k: the threshold also grows to this many times the frame's median colour distance
@@ -185,6 +192,7 @@ class SegmentationConfig:
     bg_unseen_boxes: bool = True
     bg_unseen_box_width: float = 0.8
     bg_ghost_min_edge: float = 12.0
+    bg_ghost_before_detection: bool = True
     fg_threshold: float = 15.0
     noise_k: float = 2.5
     noise_smoothing: float = 0.1
@@ -228,6 +236,9 @@ class SegmentationConfig:
                               f"{self.bg_unseen_boxes!r}")
         _num(self, "bg_unseen_box_width", 0, 1, lo_open=True)
         _num(self, "bg_ghost_min_edge", 0, 10000)
+        if not isinstance(self.bg_ghost_before_detection, bool):
+            raise ConfigError(f"SegmentationConfig.bg_ghost_before_detection: expected a bool, "
+                              f"got {self.bg_ghost_before_detection!r}")
         if not isinstance(self.bg_adapt, bool):
             raise ConfigError(f"SegmentationConfig.bg_adapt: expected a bool, got "
                               f"{self.bg_adapt!r}")

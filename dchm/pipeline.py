@@ -361,6 +361,8 @@ class Detector:
         gone: list[np.ndarray | None] = [None] * len(labels)
         if own and isinstance(self.segmenter, BackgroundSegmenter):
             labels, gone = self._unseen_in_boxes(labels, boxes)
+            if self.segmenter.config.bg_ghost_before_detection:
+                labels, gone = self._ghosts_out(small, labels, gone)
         learning = own and learn and isinstance(self.segmenter, BackgroundSegmenter)
         if learning:
             # a registered background learns the frame minus the people (selective update)
@@ -485,6 +487,31 @@ class Detector:
             out.append(kept)
             gone.append(np.where(kept == 0, lab, 0).astype(np.int32))
         return out, gone
+
+    def _ghosts_out(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
+                    gone: list[np.ndarray | None]
+                    ) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+        """``labels`` without the ghost blobs of online views (floor where the model still
+        holds a person who left: :meth:`BackgroundSegmenter.ghosts`), which would otherwise
+        be detected this frame set and absorbed only after it; they join ``gone``, so the
+        background still learns them (and absorbs them) as before."""
+        seg = self.segmenter
+        assert isinstance(seg, BackgroundSegmenter)
+        out, back = [], []
+        for lab, g, cam in zip(labels, gone, self.cameras, strict=True):
+            ids = seg.ghosts(images[cam.name], cam.name, lab) if seg.learns_online(cam.name) \
+                else np.zeros(0, np.int32)
+            if ids.size == 0:
+                out.append(lab)
+                back.append(g)
+                continue
+            drop = np.isin(lab, ids)
+            out.append(np.where(drop, 0, lab).astype(np.int32))
+            moved = np.where(drop, lab, 0).astype(np.int32)
+            if g is not None:
+                moved = np.where(g > 0, g + int(moved.max()), moved).astype(np.int32)
+            back.append(moved)
+        return out, back
 
     def _learn_online(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
                       confirmed: list[np.ndarray] | None, boxes: _BoxCache) -> None:

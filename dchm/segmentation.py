@@ -304,6 +304,22 @@ class BackgroundSegmenter:
         return (name not in self.fitted and trust is not None
                 and bool((trust == 0).any()))
 
+    def ghosts(self, frame: np.ndarray, name: str, labels: np.ndarray) -> np.ndarray:
+        """The ghost blobs of ``labels`` on online camera ``name``: label ids (K,) int32 of
+        the blobs :func:`ghost_labels` calls ghosts against this camera's model (none on a
+        fitted camera, or with ``bg_ghost_min_edge`` 0). frame: (H, W, 3) RGB at the
+        labels' size."""
+        lab = np.asarray(labels, np.int32)
+        if (name in self.fitted or self.config.bg_ghost_min_edge <= 0 or name not in self._bg
+                or not (lab > 0).any()):
+            return np.zeros(0, np.int32)
+        B = self._bg[name]
+        if B.shape[:2] != lab.shape:
+            B = shrink_image(B, lab.shape[1], lab.shape[0])
+        if frame.shape[:2] != lab.shape:
+            frame = shrink_image(frame, lab.shape[1], lab.shape[0])
+        return ghost_labels(lab, _grey(frame), _grey(B), min_edge=self.config.bg_ghost_min_edge)
+
     def _online_update(self, frame: np.ndarray, name: str, foreground: np.ndarray,
                        people: np.ndarray | None = None) -> np.ndarray:
         """What an online camera learns before its sample is taken: ghosts are absorbed

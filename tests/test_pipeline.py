@@ -282,3 +282,31 @@ def test_foreground_on_unseen_pixels_counts_only_inside_person_boxes() -> None:
     assert np.array_equal(_narrowed(np.array([[10, 0, 30, 5]]), 0.5), [[15, 0, 25, 5]])
     with pytest.raises(ConfigError, match="bg_unseen_box_width"):
         DetectorConfig.from_dict({"segmentation": {"bg_unseen_box_width": 0}})
+
+
+def test_ghosts_are_left_out_of_the_frame_sets_own_detections(tmp_path: Path) -> None:
+    """A cold start with people in view: where they stood in the seed frame becomes a ghost
+    once they walk on. Left out before detection, it gives no detection on empty floor;
+    learned only after detection (the rule off), it does, once."""
+    import shutil
+
+    from dchm.datasets import Dataset
+    from dchm.simulation import cold_start_tiny_config, write_scene
+
+    root = tmp_path / "site"
+    write_scene(root, cold_start_tiny_config(frames=3))
+    shutil.rmtree(root / "background")
+    ds = Dataset.open(root)
+
+    def far_from_everyone(on: bool) -> int:
+        det = Detector(ds.calibration, DetectorConfig.from_dict(
+            {"segmentation": {"bg_ghost_before_detection": on}}))
+        n = 0
+        for f in ds.frames:
+            res = det.detect(ds.load_frame(f).images)
+            gt = ds.ground_truth(f).positions
+            n += sum(int(np.min(np.linalg.norm(gt - [d.x, d.y], axis=1)) > 0.5)
+                     for d in res.detections)
+        return n
+
+    assert far_from_everyone(True) < far_from_everyone(False)

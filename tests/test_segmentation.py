@@ -418,3 +418,44 @@ def test_unseen_pixels_outside_every_person_box_once_the_boxes_are_trusted() -> 
     assert fitted.unseen_outside("C1", boxes) is None
     with pytest.raises(ConfigError, match="bg_unseen_boxes"):
         SegmentationConfig(bg_unseen_boxes=1)  # type: ignore[arg-type]
+
+
+# -- ghosts: floor the model still holds a departed person on -------------------------------
+def _floor(h: int = 60, w: int = 80) -> np.ndarray:
+    """(h, w, 3) uint8: a smooth floor, no edges."""
+    ramp = np.linspace(90, 130, w, dtype=np.float32)[None, :, None]
+    return np.broadcast_to(ramp, (h, w, 3)).astype(np.uint8).copy()
+
+
+def _with_person(img: np.ndarray, x: int) -> np.ndarray:
+    out = img.copy()
+    out[15:50, x:x + 10] = (30, 40, 160)
+    return out
+
+
+def test_a_departed_person_is_a_ghost_and_an_arriving_one_is_not() -> None:
+    seg = BackgroundSegmenter(SegmentationConfig(bg_seed_boxes=False))
+    floor = _floor()
+    seg.seed("C", _with_person(floor, 20))          # the seed frame holds a person at x=20
+    # the person walked off to x=55: a ghost where they stood, a person where they are
+    frame = _with_person(floor, 55)
+    fg = seg.foreground(frame, "C", learn=False)
+    labels = components(fg)
+    at_seed, at_new = int(labels[30, 25]), int(labels[30, 60])
+    assert at_seed > 0 and at_new > 0 and at_seed != at_new
+    ghosts = seg.ghosts(frame, "C", labels)
+    assert at_seed in ghosts.tolist()
+    assert at_new not in ghosts.tolist()
+
+
+def test_ghosts_are_none_on_fitted_cameras_or_with_the_edge_test_off() -> None:
+    floor = _floor()
+    frame = _with_person(floor, 55)
+    labels = np.zeros(floor.shape[:2], np.int32)
+    labels[15:50, 20:30] = 1
+    fitted = BackgroundSegmenter(SegmentationConfig())
+    fitted.fit({"C": _with_person(floor, 20)})
+    assert fitted.ghosts(frame, "C", labels).size == 0
+    off = BackgroundSegmenter(SegmentationConfig(bg_seed_boxes=False, bg_ghost_min_edge=0.0))
+    off.seed("C", _with_person(floor, 20))
+    assert off.ghosts(frame, "C", labels).size == 0
