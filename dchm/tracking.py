@@ -126,7 +126,9 @@ class TrackerConfig:
     weight 1.25 (among 1 / 1.25 / 1.5 / 2) were chosen on eight synthetic crossing scenes
     (``dchm simulate --preset crossing``, seeds 1-8; the detector's defaults): mean IDF1
     77.0 -> 89.3, ID switches 9 -> 4 per scene; then checked on EPFL Terrace frames (74.2
-    -> 92.1, 12 -> 3 switches) and on the crossing scenes at 1.2 s. A gate that shrinks for
+    -> 92.1, 12 -> 3 switches) and on the crossing scenes at 1.2 s. The distinct recovery
+    (ratio 0.6 up to 0.6; ratios 0.6-0.8 and distances 0.5-0.7 all gave 90.0-90.1) then
+    89.3 -> 90.1, Terrace 92.1 (the same), held-out seeds 9-16 83.4 -> 83.9. A gate that shrinks for
     frame sets close together, ``coast_damping``, a matching cascade (coasting tracks
     choose last) and a lightness channel lost on the crossing scenes and stay out.
     ``gate_speed`` 3 m/s (the gate widening for frame sets far apart) changes nothing at
