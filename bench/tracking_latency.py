@@ -1,7 +1,7 @@
 """What tracking adds per frame set: appearance descriptors + the tracker, at 30 people.
 
     python bench/tracking_latency.py [--people 30] [--cameras 4] [--frames 8] [--rounds 5]
-                                     [--size 960x540]
+                                     [--size 960x540] [--against TREE]
 
 A synthetic site (``dchm simulate``'s generator, Wildtrack layout, ``--people`` walking) is
 run through :class:`dchm.Detector` (background from the scene's empty frames, the shipped
@@ -12,6 +12,12 @@ the detector: :meth:`dchm.tracking.Tracker.describe` (one block per camera) and
 beside the position-only tracker. Prints the median ms per frame set of each, the
 detector's own median time for scale, and whether descriptors + tracker stay within the
 10 ms budget. Timings are this machine's; compare them as ratios to the detector's.
+
+``--against TREE`` (a checkout of another commit, e.g. a ``git worktree``): the same
+frame sets are also described and tracked by that tree's ``dchm.tracking`` and
+``dchm.appearance`` (imported as a separate package), rounds interleaved with this tree's,
+and the bench prints both medians and candidate / baseline ratios: what to read on a
+machine whose speed drifts from minute to minute.
 """
 
 from __future__ import annotations
@@ -30,6 +36,40 @@ sys.path.insert(0, str(REPO))
 BUDGET_MS = 10.0
 
 
+def load_tree(tree: Path, name: str = "dchm_baseline"):  # type: ignore[no-untyped-def]
+    """Another checkout's ``dchm`` package as ``name`` (its relative imports stay inside it);
+    returns its ``tracking`` module."""
+    import importlib
+    import importlib.util
+
+    pkg = Path(tree) / "dchm"
+    if not (pkg / "tracking.py").is_file():
+        raise SystemExit(f"--against {tree}: no dchm/tracking.py there")
+    spec = importlib.util.spec_from_file_location(name, pkg / "__init__.py",
+                                                  submodule_search_locations=[str(pkg)])
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return importlib.import_module(f"{name}.tracking")
+
+
+def time_tracking(tracking, sets, names):  # type: ignore[no-untyped-def]
+    """One round over ``sets`` with ``tracking``'s Tracker: per frame set (descriptor ms,
+    tracker ms)."""
+    tracker = tracking.Tracker(tracking.TrackerConfig())
+    out = []
+    for i, (res, images) in enumerate(sets):
+        pos = np.array([[d.x, d.y] for d in res.detections]).reshape(-1, 2)
+        t0 = time.perf_counter()
+        desc = tracker.describe(res.detections, res.masks, images, names)
+        t1 = time.perf_counter()
+        tracker.update(pos, 0.5 * i, desc)
+        t2 = time.perf_counter()
+        out.append(((t1 - t0) * 1000.0, (t2 - t1) * 1000.0))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--people", type=int, default=30)
@@ -37,7 +77,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--size", default="960x540", help="image size WxH")
+    ap.add_argument("--against", type=Path, default=None,
+                    help="another checkout: time its tracker beside this one, as ratios")
     args = ap.parse_args(argv)
+    base = load_tree(args.against) if args.against is not None else None
 
     from dchm import Detector
     from dchm.datasets import Dataset
@@ -77,6 +120,21 @@ def main(argv: list[str] | None = None) -> int:
             desc_ms.append((t1 - t0) * 1000.0)
             track_ms.append((t2 - t1) * 1000.0)
             plain_ms.append((t3 - t2) * 1000.0)
+    if base is not None:
+        from dchm import tracking as mine
+
+        runs: dict[str, list[tuple[float, float]]] = {"baseline": [], "candidate": []}
+        for _ in range(args.rounds):
+            runs["baseline"] += time_tracking(base, sets, names)
+            runs["candidate"] += time_tracking(mine, sets, names)
+        med = {k: np.median(np.array(v), axis=0) for k, v in runs.items()}
+        print(f"against {args.against}: median ms / frame set, rounds interleaved")
+        print("| tree | descriptors | tracker | total |\n| --- | ---: | ---: | ---: |")
+        for k in ("baseline", "candidate"):
+            print(f"| {k} | {med[k][0]:.2f} | {med[k][1]:.2f} | {med[k].sum():.2f} |")
+        b, c = med["baseline"], med["candidate"]
+        print(f"candidate / baseline: descriptors {c[0] / b[0]:.3f}, tracker "
+              f"{c[1] / b[1]:.3f}, total {c.sum() / b.sum():.3f}")
     d, t, p = (float(np.median(v)) for v in (desc_ms, track_ms, plain_ms))
     total = d + t
     print(f"site: {args.cameras} cameras {w}x{h}, {args.people} people walking, "

@@ -89,12 +89,14 @@ def label_histograms(image: np.ndarray, labels: np.ndarray, bands: int = 3, bins
                        cv2.COLOR_RGB2HSV).reshape(-1, 3)
     hue = np.minimum(hsv[:, 0].astype(np.int64) * bins // 180, bins - 1)
     sat = np.minimum(hsv[:, 1].astype(np.int64) * bins // 256, bins - 1)
-    objs = find_objects(labels.astype(np.int32, copy=False))
+    # each mask's rows, from the sampled grid (find_objects on it costs 1 / stride**2)
+    objs = find_objects(np.ascontiguousarray(labels[::stride, ::stride], np.int32))
     top = np.zeros(len(objs) + 1, np.int64)
     tall = np.ones(len(objs) + 1, np.int64)
     for k, sl in enumerate(objs, start=1):
         if sl is not None:
-            top[k], tall[k] = sl[0].start, max(sl[0].stop - sl[0].start, 1)
+            top[k] = sl[0].start * stride
+            tall[k] = max((sl[0].stop - sl[0].start) * stride, 1)
     band = np.minimum(((rr - top[lab]) * bands) // tall[lab], bands - 1)
     cells = bins * bins
     key = (lab * bands + band) * cells + hue * bins + sat

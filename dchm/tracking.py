@@ -394,18 +394,24 @@ class Tracker:
         q = np.zeros((4, 4))
         q[np.ix_([0, 2], [0, 2])] = q1
         q[np.ix_([1, 3], [1, 3])] = q1
-        for tr in self.tracks:
-            tr.state = f @ tr.state
-            tr.cov = f @ tr.cov @ f.T + q
+        if not self.tracks:
+            return
+        states = np.stack([tr.state for tr in self.tracks]) @ f.T          # (T, 4)
+        covs = f @ np.stack([tr.cov for tr in self.tracks]) @ f.T + q     # (T, 4, 4)
+        for tr, x, p in zip(self.tracks, states, covs, strict=True):
+            tr.state, tr.cov = x, p
 
     def _correct(self, tr: Track, z: np.ndarray) -> None:
-        h = np.zeros((2, 4))
-        h[0, 0] = h[1, 1] = 1.0
-        r = np.eye(2) * self.config.meas_std ** 2
-        s = h @ tr.cov @ h.T + r
-        k = tr.cov @ h.T @ np.linalg.inv(s)
-        tr.state = tr.state + k @ (z - h @ tr.state)
-        tr.cov = (np.eye(4) - k @ h) @ tr.cov
+        # Kalman update with H = [I2 0]: H P H^T is P's top-left block, P H^T its first two
+        # columns; the 2 x 2 innovation covariance is inverted in closed form.
+        p = tr.cov
+        r2 = self.config.meas_std ** 2
+        a, b, c, d = p[0, 0] + r2, p[0, 1], p[1, 0], p[1, 1] + r2
+        det = a * d - b * c
+        s_inv = np.array([[d, -b], [-c, a]]) / det
+        k = p[:, :2] @ s_inv
+        tr.state = tr.state + k @ (np.asarray(z, np.float64) - tr.state[:2])
+        tr.cov = p - k @ p[:2, :]
         speed = float(np.hypot(tr.state[2], tr.state[3]))
         if speed > self.config.max_speed:
             tr.state[2:] *= self.config.max_speed / speed
