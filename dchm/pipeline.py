@@ -797,9 +797,10 @@ def _narrowed(boxes: np.ndarray, fraction: float) -> np.ndarray:
 
 def _with_unseen(labels: list[np.ndarray], gone: list[np.ndarray | None]
                  ) -> list[np.ndarray]:
-    """Per view, ``labels`` with the labels :meth:`Detector._unseen_in_boxes` took out
-    (``gone``) put back under new ids, so that the background learns from all of its
-    foreground, as it would without ``segmentation.bg_unseen_boxes``."""
+    """Per view, ``labels`` with the labels :meth:`Detector._unseen_in_boxes` and
+    :meth:`Detector._ghosts_out` took out (``gone``) put back under new ids, so that the
+    background learns from all of its foreground (and absorbs its ghosts), as it would
+    without ``segmentation.bg_unseen_boxes`` and ``bg_ghost_before_detection``."""
     out = []
     for lab, g in zip(labels, gone, strict=True):
         if g is not None:
