@@ -84,6 +84,14 @@ class SegmentationConfig:
     bg_max_masked: a pixel kept out of more than this many samples in a row is learned all
         the same (15 samples = 60 frames by default: a person standing for a minute at
         1 frame set / s stays foreground; a changed wall does not stay for ever).
+    bg_unseen_max_masked: on an online view whose person boxes are not trusted
+        (``bg_box_trust``), a pixel never yet seen as background (trust 0) kept out of more
+        than this many samples in a row is learned all the same (samples; 0 = only
+        ``bg_max_masked``). No box vouches for a person there, and foreground that stays on
+        floor never seen is most often a ghost of the first frame that touches someone
+        beside it (one blob, so the ghost test cannot take it): on the synthetic cold-start
+        preset one such ghost gave 25 of its 37 false positives until ``bg_max_masked`` ran
+        out. Views with trusted boxes (terrace-dev) are left alone.
     bg_seed_tolerance: a background seeded from footage (a stack of frames, as ``dchm
         replay`` and training register a site without empty frames) takes per pixel the
         colour most frames agree on within this RGB distance
@@ -176,6 +184,7 @@ class SegmentationConfig:
     bg_adapt: bool = True
     bg_mask_dilation: int = 3
     bg_max_masked: int = 15
+    bg_unseen_max_masked: int = 8
     bg_seed_tolerance: float = 15.0
     bg_seed_candidates: int = 12
     bg_warmup: int = 10
@@ -216,6 +225,7 @@ class SegmentationConfig:
         _num(self, "bg_sample_every", 1, integer=True)
         _num(self, "bg_mask_dilation", 0, 50, integer=True)
         _num(self, "bg_max_masked", 0, 65535, integer=True)
+        _num(self, "bg_unseen_max_masked", 0, 65535, integer=True)
         _num(self, "bg_seed_tolerance", 0, 442, lo_open=True)
         _num(self, "bg_seed_candidates", 1, 1000, integer=True)
         _num(self, "bg_warmup", 0, 100000, integer=True)

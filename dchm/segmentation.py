@@ -297,6 +297,19 @@ class BackgroundSegmenter:
             out = (trust == 0) & ~pm
         return out if out.any() else None
 
+    def _masked_limit(self, name: str, shape: tuple[int, ...]) -> int | np.ndarray:
+        """How many samples in a row a pixel of camera ``name`` may be kept out before it is
+        learned: ``bg_max_masked``, or per pixel ``bg_unseen_max_masked`` on the pixels never
+        seen as background of an online view whose person boxes are not trusted."""
+        cfg = self.config
+        trust = self._trust.get(name)
+        if (cfg.bg_unseen_max_masked <= 0 or name in self.fitted or trust is None
+                or trust.shape != shape
+                or self._box_cover.get(name, 0.0) >= cfg.bg_box_trust):
+            return cfg.bg_max_masked
+        return np.where(trust == 0, min(cfg.bg_unseen_max_masked, cfg.bg_max_masked),
+                        cfg.bg_max_masked)
+
     def needs_people(self, name: str) -> bool:
         """Whether camera ``name`` is online with pixels never seen yet (then the
         :class:`~dchm.pipeline.Detector` finds person boxes for :meth:`observe`)."""
@@ -426,7 +439,7 @@ class BackgroundSegmenter:
                 run = np.zeros(fg.shape, np.uint16)
             run = np.where(fg, np.minimum(run + 1, 65535), 0).astype(np.uint16)
             self._masked_run[camera_name] = run
-            fg &= run <= cfg.bg_max_masked
+            fg &= run <= self._masked_limit(camera_name, fg.shape)
             if fg.any() and camera_name in self.fitted:
                 B = self._bg[camera_name]
                 if B.shape != frame.shape:

@@ -420,6 +420,38 @@ def test_unseen_pixels_outside_every_person_box_once_the_boxes_are_trusted() -> 
         SegmentationConfig(bg_unseen_boxes=1)  # type: ignore[arg-type]
 
 
+def _persistent_on_unseen(box_cover: float, frames: int = 24) -> float:
+    """A green patch stays in view, as foreground, on pixels never seen as background (the
+    first frame's filled-in person box) for ``frames`` frame sets. Returns how far (mean RGB
+    distance) the model is from the green patch there."""
+    bg = _background()
+    first = bg.copy()
+    first[20:60, 40:60] = (200, 30, 200)
+    hole = np.zeros((H, W), bool)
+    hole[15:65, 35:65] = True
+    seg = BackgroundSegmenter(SegmentationConfig(bg_box_trust=0.7, noise_smoothing=1.0))
+    seg.seed("C1", first, hole)
+    seg.note_box_coverage("C1", box_cover)
+    frame = bg.copy()
+    frame[25:55, 42:58] = (40, 200, 40)
+    labels = np.zeros((H, W), np.int32)
+    labels[25:55, 42:58] = 1
+    for _ in range(frames):
+        seg.observe(frame, "C1", labels)
+    model = seg.background("C1", H, W)[25:55, 42:58].astype(np.float64)
+    return float(np.abs(model - (40, 200, 40)).sum(axis=2).mean())
+
+
+def test_foreground_staying_on_never_seen_pixels_is_learned_sooner_without_trusted_boxes(
+) -> None:
+    cfg = SegmentationConfig()
+    assert cfg.bg_unseen_max_masked < cfg.bg_max_masked
+    assert _persistent_on_unseen(box_cover=0.2) < 10.0     # boxes not trusted: learned
+    assert _persistent_on_unseen(box_cover=0.95) > 100.0   # trusted: bg_max_masked only
+    with pytest.raises(ConfigError, match="bg_unseen_max_masked"):
+        SegmentationConfig(bg_unseen_max_masked=-1)
+
+
 # -- ghosts: floor the model still holds a departed person on -------------------------------
 def _floor(h: int = 60, w: int = 80) -> np.ndarray:
     """(h, w, 3) uint8: a smooth floor, no edges."""
