@@ -54,10 +54,10 @@ def load_tree(tree: Path, name: str = "dchm_baseline"):  # type: ignore[no-untyp
     return importlib.import_module(f"{name}.tracking")
 
 
-def time_tracking(tracking, sets, names):  # type: ignore[no-untyped-def]
-    """One round over ``sets`` with ``tracking``'s Tracker: per frame set (descriptor ms,
-    tracker ms)."""
-    tracker = tracking.Tracker(tracking.TrackerConfig())
+def time_tracking(tracking, sets, names, config=None):  # type: ignore[no-untyped-def]
+    """One round over ``sets`` with ``tracking``'s Tracker (``config``, default its
+    defaults): per frame set (descriptor ms, tracker ms)."""
+    tracker = tracking.Tracker(config if config is not None else tracking.TrackerConfig())
     out = []
     for i, (res, images) in enumerate(sets):
         pos = np.array([[d.x, d.y] for d in res.detections]).reshape(-1, 2)
@@ -83,9 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     base = load_tree(args.against) if args.against is not None else None
 
     from dchm import Detector
+    from dchm import tracking as mine
     from dchm.datasets import Dataset
     from dchm.simulation import SceneConfig, write_scene
-    from dchm.tracking import Tracker, TrackerConfig
+    from dchm.tracking import TrackerConfig
 
     w, h = (int(v) for v in args.size.lower().split("x"))
     cfg = SceneConfig(cameras=args.cameras, people=args.people, frames=args.frames,
@@ -107,22 +108,13 @@ def main(argv: list[str] | None = None) -> int:
     people = np.mean([len(r.detections) for r, _ in sets])
     desc_ms, track_ms, plain_ms = [], [], []
     for _ in range(args.rounds):
-        tracker, plain = Tracker(TrackerConfig()), Tracker(TrackerConfig.position_only())
-        for i, (res, images) in enumerate(sets):
-            pos = np.array([[d.x, d.y] for d in res.detections]).reshape(-1, 2)
-            t0 = time.perf_counter()
-            desc = tracker.describe(res.detections, res.masks, images, names)
-            t1 = time.perf_counter()
-            tracker.update(pos, 0.5 * i, desc)
-            t2 = time.perf_counter()
-            plain.update(pos, 0.5 * i)
-            t3 = time.perf_counter()
-            desc_ms.append((t1 - t0) * 1000.0)
-            track_ms.append((t2 - t1) * 1000.0)
-            plain_ms.append((t3 - t2) * 1000.0)
+        for d, t in time_tracking(mine, sets, names):
+            desc_ms.append(d)
+            track_ms.append(t)
+        # position only: describe() gives None at once, so its time is the tracker's
+        plain_ms += [t for _, t in time_tracking(mine, sets, names,
+                                                  TrackerConfig.position_only())]
     if base is not None:
-        from dchm import tracking as mine
-
         runs: dict[str, list[tuple[float, float]]] = {"baseline": [], "candidate": []}
         for _ in range(args.rounds):
             runs["baseline"] += time_tracking(base, sets, names)

@@ -507,10 +507,7 @@ class Detector:
                 continue
             drop = np.isin(lab, ids)
             out.append(np.where(drop, 0, lab).astype(np.int32))
-            moved = np.where(drop, lab, 0).astype(np.int32)
-            if g is not None:
-                moved = np.where(g > 0, g + int(moved.max()), moved).astype(np.int32)
-            back.append(moved)
+            back.append(_put_back(np.where(drop, lab, 0).astype(np.int32), g))
         return out, back
 
     def _learn_online(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
@@ -801,13 +798,16 @@ def _with_unseen(labels: list[np.ndarray], gone: list[np.ndarray | None]
     :meth:`Detector._ghosts_out` took out (``gone``) put back under new ids, so that the
     background learns from all of its foreground (and absorbs its ghosts), as it would
     without ``segmentation.bg_unseen_boxes`` and ``bg_ghost_before_detection``."""
-    out = []
-    for lab, g in zip(labels, gone, strict=True):
-        if g is not None:
-            back = (lab == 0) & (g > 0)
-            lab = np.where(back, g + int(lab.max()), lab).astype(np.int32)
-        out.append(lab)
-    return out
+    return [_put_back(lab, g) for lab, g in zip(labels, gone, strict=True)]
+
+
+def _put_back(labels: np.ndarray, gone: np.ndarray | None) -> np.ndarray:
+    """(H, W) ``labels`` with the labels of ``gone`` (taken out of them, or ``None``) back
+    where ``labels`` has none, their ids shifted past ``labels``' own."""
+    if gone is None:
+        return labels
+    back = (labels == 0) & (gone > 0)
+    return np.where(back, gone + int(labels.max()), labels).astype(np.int32)
 
 
 def _without_cut_bottom(labels: np.ndarray) -> np.ndarray:

@@ -349,9 +349,8 @@ class BackgroundSegmenter:
         B = self._bg[name]
         if B.shape != frame.shape:
             B = shrink_image(B, frame.shape[1], frame.shape[0])
-        grey = _grey(frame)
-        if cfg.bg_ghost_min_edge > 0 and fg.any():
-            ghosts = ghost_labels(lab, grey, _grey(B), min_edge=cfg.bg_ghost_min_edge)
+        if fg.any():
+            ghosts = self.ghosts(frame, name, lab)
             if ghosts.size:
                 gm = np.isin(lab, ghosts)
                 if cfg.bg_mask_dilation > 0:
