@@ -362,6 +362,16 @@ class FusionConfig:
         behind them. With min_height 0.1 (scratch runs, shipped ONNX): MultiviewX 61.4 ->
         62.8 (precision 91.8 -> 99.3), synthetic 85.3 -> 85.5; on terrace-dev (every other
         frame) it is neutral with the noisy thresholds below.
+    occluded_max_coverage: with ``min_confirmations`` (noisy footage), a point that every
+        other view that sees it sees only behind such an occluder is kept like a point no
+        other view sees, where at most this many other views cover its ground spot (views
+        on that spot, 0 = off: such a point needs a confirmation it cannot get). On the
+        cold-start preset, whose people most views see behind others or not at all, a
+        person seen by one view lost the points another view saw behind a nearer person.
+        1 (``dchm replay --local``, shipped ONNX): preset 81.9 -> 84.7 with its empty
+        frames, 73.8 -> 76.4 from a cold start; terrace-dev all frames (batch) 86.8 ->
+        87.5, test split from a cold start 84.1 -> 83.9; any coverage: 88.0 and 83.5;
+        MultiviewX and the synthetic bench scene are not noisy (unchanged).
     """
 
     max_side: int = 640
@@ -374,9 +384,11 @@ class FusionConfig:
     max_height: float = 2.3
     max_depth: float = 100.0
     occlusion_ratio: float = 0.7
+    occluded_max_coverage: int = 1
 
     def __post_init__(self) -> None:
         _num(self, "max_side", 32, 8192, integer=True)
+        _num(self, "occluded_max_coverage", 0, 64, integer=True)
         _num(self, "occlusion_ratio", 0, 1)
         _num(self, "stride", 1, 64, integer=True)
         _num(self, "filter_dilation", 0, 100, integer=True)
@@ -469,6 +481,20 @@ class ClusteringConfig:
         75.7, MultiviewX sample 67.0 -> 67.4, synthetic 85.5 unchanged (scratch runs,
         shipped ONNX).
     split_min_points: a mask names a person of that split with at least this many points.
+    one_mask_one_person: a cluster with one view's points is dropped when its main mask
+        gave a passing cluster of several views at least ``min_samples`` points and that
+        cluster lies within ``placed_twice_lateral`` metres of its ray from the mask's
+        camera (our addition): one mask's points at two depths along one ray are one
+        person placed twice (a ghost's floor patch below a person's feet at a cold start
+        moves the view's depth). Only for masks on pixels whose background the view has
+        not learned yet (seen as background in fewer than ``bg_trust_frames`` frames): where
+        it has, two depths in one mask are two people. ``dchm replay --local``, shipped
+        ONNX: cold-start preset 76.4 -> 78.9, terrace-dev test split from a cold start 83.9
+        (the same), synthetic bench scene cold 43.7 (the same), MultiviewX cold -0.5 ->
+        2.3; batch rows unchanged. For every mask (no ray test, no trust test) it cost
+        MultiviewX 74.4 -> 69.3 and the synthetic bench scene 85.8 -> 80.7 (merged people);
+        with the ray test alone, 74.4 and 85.3.
+    placed_twice_lateral: that distance across the ray, metres.
     """
 
     tau_cluster: int = 10
@@ -491,9 +517,15 @@ class ClusteringConfig:
     bearing_max_points: int = 800
     split_separation: float = 0.5
     split_min_points: int = 20
+    one_mask_one_person: bool = True
+    placed_twice_lateral: float = 0.3
 
     def __post_init__(self) -> None:
         _num(self, "tau_cluster", 0, integer=True)
+        _num(self, "placed_twice_lateral", 0)
+        if not isinstance(self.one_mask_one_person, bool):
+            raise ConfigError(f"ClusteringConfig.one_mask_one_person: expected a bool, got "
+                              f"{self.one_mask_one_person!r}")
         _num(self, "split_separation", 0)
         _num(self, "split_min_points", 1, integer=True)
         _choice(self, "position", ("median", "bearings"))

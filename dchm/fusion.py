@@ -107,7 +107,8 @@ def height_filter(g: Gaussians, min_height: float, max_height: float) -> np.ndar
 
 def foreground_votes(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence[np.ndarray],
                      *, dilation: int = 0, depths: Sequence[np.ndarray] | None = None,
-                     occlusion_ratio: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                     occlusion_ratio: float = 0.0, return_occluded: bool = False
+                     ) -> tuple[np.ndarray, ...]:
     """Per Gaussian, how many other views reject and confirm it (DESIGN.md step 5).
 
     Each Gaussian is projected into every view other than its source. A view *rejects* it
@@ -123,13 +124,16 @@ def foreground_votes(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence
 
     cams: the cameras, index = view index of ``g.view``; foregrounds: per view (H, W) bool
     or labels (> 0 = foreground), at that camera's size.
-    Returns (rejections (N,) int32, confirmations (N,) int32).
+    Returns (rejections (N,) int32, confirmations (N,) int32), and with ``return_occluded``
+    also occluded (N,) int32: the views that see the point behind such an occluder.
     """
     n = len(g)
     rejections = np.zeros(n, np.int32)
     confirmations = np.zeros(n, np.int32)
+    occluded = np.zeros(n, np.int32)
     if n == 0:
-        return rejections, confirmations
+        return (rejections, confirmations, occluded) if return_occluded else (
+            rejections, confirmations)
     kernel = (cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation + 1, 2 * dilation + 1))
               if dilation > 0 else None)
     for j, (cam, fg) in enumerate(zip(cams, foregrounds, strict=True)):
@@ -152,9 +156,12 @@ def foreground_votes(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequence
         fg = ~bg
         if depths is not None and occlusion_ratio > 0:
             d = np.asarray(depths[j])[vi, ui]
-            fg &= ~((d > 0) & (d < occlusion_ratio * z[seen]))
+            behind = fg & (d > 0) & (d < occlusion_ratio * z[seen])
+            occluded[si[behind]] += 1
+            fg &= ~behind
         confirmations[si[fg]] += 1
-    return rejections, confirmations
+    return (rejections, confirmations, occluded) if return_occluded else (
+        rejections, confirmations)
 
 
 def ground_coverage(g: Gaussians, cams: Sequence[Camera]) -> np.ndarray:
@@ -184,7 +191,8 @@ def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequenc
                       confirm_weight: float = 0.0, min_confirmations: int = 0,
                       unseen_ok: np.ndarray | None = None,
                       depths: Sequence[np.ndarray] | None = None,
-                      occlusion_ratio: float = 0.0) -> np.ndarray:
+                      occlusion_ratio: float = 0.0,
+                      occluded_ok: np.ndarray | None = None) -> np.ndarray:
     """Cross-view foreground filter (DESIGN.md step 5).
 
     Views reject or confirm each Gaussian as :func:`foreground_votes` counts them. A point
@@ -208,6 +216,10 @@ def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequenc
         unless ``unseen_ok`` ((N,) bool) says otherwise for it.
     depths, occlusion_ratio: views whose foreground there lies well in front of the point
         neither confirm nor reject it (:func:`foreground_votes`).
+    occluded_ok: optional (N,) bool, for ``min_confirmations``: where true, a point that
+        every other view that sees it sees only behind an occluder (no view confirms or
+        rejects it) is kept, like a point no other view sees: it could not have been
+        confirmed (a person whom the others see only behind someone nearer).
 
     Returns
     -------
@@ -215,14 +227,17 @@ def foreground_filter(g: Gaussians, cams: Sequence[Camera], foregrounds: Sequenc
     """
     if len(g) == 0:
         return np.zeros(0, bool)
-    rejections, confirmations = foreground_votes(g, cams, foregrounds, dilation=dilation,
-                                                 depths=depths,
-                                                 occlusion_ratio=occlusion_ratio)
+    rejections, confirmations, occluded = foreground_votes(
+        g, cams, foregrounds, dilation=dilation, depths=depths,
+        occlusion_ratio=occlusion_ratio, return_occluded=True)
     keep = rejections <= max_rejections + confirm_weight * confirmations
     if min_confirmations > 0:
         seen = rejections + confirmations
         need = np.minimum(min_confirmations, seen)
-        if unseen_ok is not None:
-            need = np.where(seen == 0, np.where(unseen_ok, 0, min_confirmations), need)
+        if unseen_ok is not None or occluded_ok is not None:
+            free = np.zeros(len(g), bool) if unseen_ok is None else np.asarray(unseen_ok, bool)
+            if occluded_ok is not None:
+                free = free | (np.asarray(occluded_ok, bool) & (occluded > 0))
+            need = np.where(seen == 0, np.where(free, 0, min_confirmations), need)
         keep &= confirmations >= need
     return keep

@@ -430,13 +430,16 @@ class Detector:
 
         t = time.perf_counter()
         fc, cc = self.effective_filters()
+        cover = ground_coverage(g, self.cameras) if fc.min_confirmations > 0 else None
         keep = foreground_filter(g, self.cameras, labels, dilation=fc.filter_dilation,
                                  max_rejections=fc.max_rejections,
                                  confirm_weight=fc.confirm_weight,
                                  min_confirmations=fc.min_confirmations,
-                                 unseen_ok=(ground_coverage(g, self.cameras) == 0
-                                            if fc.min_confirmations > 0 else None),
-                                 depths=depth, occlusion_ratio=fc.occlusion_ratio)
+                                 unseen_ok=None if cover is None else cover == 0,
+                                 depths=depth, occlusion_ratio=fc.occlusion_ratio,
+                                 occluded_ok=(None if cover is None
+                                              or fc.occluded_max_coverage <= 0
+                                              else cover <= fc.occluded_max_coverage))
         g = g.subset(keep)
         tm["filter"] = _ms(t)
 
@@ -681,6 +684,9 @@ class Detector:
         multiview = (counts >= cc.min_samples).sum(axis=1) >= 2
         ok = conf >= np.where(multiview, min(cc.multiview_confidence, cc.min_confidence),
                               cc.min_confidence)
+        if cc.one_mask_one_person and ok.any():
+            ok &= ~self._placed_twice(clusters, g, counts, ok & multiview, ok & ~multiview,
+                                      cc.min_samples, cc.placed_twice_lateral, labels)
         if feet is not None:
             ok |= self._boxed_singles(clusters, centres, g, conf, counts, ok, ~multiview,
                                       feet, cc.min_samples, labels)
@@ -718,6 +724,52 @@ class Detector:
             dets.append(Detection(float(centres[i, 0]), float(centres[i, 1]), float(conf[i]),
                                   views, {names[v]: lab for v, lab in sorted(own.items())}))
         return dets
+
+    def _placed_twice(self, clusters: list[Cluster], g: Gaussians, counts: np.ndarray,
+                      placed: np.ndarray, single: np.ndarray, min_points: int,
+                      lateral: float, labels: list[np.ndarray]) -> np.ndarray:
+        """(K,) bool: the clusters with one view's points (``single``) that place a person a
+        cluster of several views (``placed``, passing) already placed. The single cluster's
+        main mask (:func:`dchm.clustering.dominant_masks`) gave that cluster at least
+        ``min_points`` points too, and that cluster lies within ``lateral`` metres of the
+        single cluster's ray from the mask's camera (ground plane): one mask's points at two
+        depths along one ray are one person whose depth that view got wrong (a ghost's floor
+        patch below their feet at a cold start), while two people side by side in one
+        merged blob lie on different rays. Only masks that hold pixels whose background the
+        view has not yet learned (:meth:`BackgroundSegmenter.untrusted`; a registered
+        background has none): where it has, two depths in one mask are two people."""
+        out = np.zeros(len(clusters), bool)
+        seg = self.segmenter
+        if not placed.any() or not single.any() or not isinstance(seg, BackgroundSegmenter):
+            return out
+        low = [seg.untrusted(cam.name, lab.shape)
+               for cam, lab in zip(self.cameras, labels, strict=True)]
+        if all(x is None for x in low):
+            return out
+        taken: dict[tuple[int, int], list[int]] = {}
+        idx_p = np.nonzero(placed)[0]
+        for j, keys in zip(idx_p, cluster_masks([clusters[j] for j in idx_p], g.view,
+                                                 g.label, min_points), strict=True):
+            for key in keys:
+                taken.setdefault(key, []).append(int(j))
+        idx = np.nonzero(single)[0]
+        dom = dominant_masks([clusters[i] for i in idx], g.view, g.label, len(self.cameras),
+                             counts[idx])
+        for k, i in enumerate(idx):
+            key = (int(dom[k, 0]), int(dom[k, 1]))
+            view_low = low[key[0]]
+            if key not in taken or view_low is None or not (
+                    view_low & (labels[key[0]] == key[1])).any():
+                continue
+            cam = self.camera_ground_xy[key[0]]
+            ray = clusters[i].centre - cam
+            norm = float(np.hypot(ray[0], ray[1]))
+            if norm <= 0:
+                continue
+            other = np.stack([clusters[j].centre for j in taken[key]]) - cam
+            across = np.abs(ray[0] * other[:, 1] - ray[1] * other[:, 0]) / norm
+            out[i] = bool((across < lateral).any())
+        return out
 
     def _boxed_singles(self, clusters: list[Cluster], centres: np.ndarray, g: Gaussians,
                        conf: np.ndarray, counts: np.ndarray, passed: np.ndarray,

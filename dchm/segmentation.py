@@ -310,6 +310,23 @@ class BackgroundSegmenter:
         return np.where(trust == 0, min(cfg.bg_unseen_max_masked, cfg.bg_max_masked),
                         cfg.bg_max_masked)
 
+    def untrusted(self, name: str, shape: tuple[int, int]) -> np.ndarray | None:
+        """(H, W) bool at ``shape``: online camera ``name``'s pixels whose background has
+        been seen (as background) in fewer than ``bg_trust_frames`` frames, the pixels whose
+        foreground may still be the model's error; ``None`` for a fitted camera or one with
+        no such pixels."""
+        with self._lock:
+            trust = self._trust.get(name)
+            if name in self.fitted or trust is None:
+                return None
+            low = trust < self.config.bg_trust_frames
+        if not low.any():
+            return None
+        if low.shape != tuple(shape):
+            low = cv2.resize(low.astype(np.uint8), (shape[1], shape[0]),
+                             interpolation=cv2.INTER_NEAREST) > 0
+        return low
+
     def needs_people(self, name: str) -> bool:
         """Whether camera ``name`` is online with pixels never seen yet (then the
         :class:`~dchm.pipeline.Detector` finds person boxes for :meth:`observe`)."""

@@ -134,6 +134,22 @@ def test_occluder_in_front_neither_confirms_nor_rejects() -> None:
                              unseen_ok=covered).tolist() == [True]
     assert foreground_filter(g, cams, fgs, min_confirmations=1, unseen_ok=covered,
                              depths=depths, occlusion_ratio=0.7).tolist() == [False]
+    # ... unless the occluder is all the views that see it show: then it could not have
+    # been confirmed, and counts as unseen where ``occluded_ok`` allows
+    votes = foreground_votes(g, cams, fgs, depths=depths, occlusion_ratio=0.7,
+                             return_occluded=True)
+    assert [int(a[0]) for a in votes] == [0, 0, 1]
+    assert foreground_filter(g, cams, fgs, min_confirmations=1, unseen_ok=covered,
+                             depths=depths, occlusion_ratio=0.7,
+                             occluded_ok=np.array([True])).tolist() == [True]
+    assert foreground_filter(g, cams, fgs, min_confirmations=1, unseen_ok=covered,
+                             depths=depths, occlusion_ratio=0.7,
+                             occluded_ok=np.array([False])).tolist() == [False]
+    # a view that shows background there still rejects it
+    assert foreground_filter(g, cams, [fgs[0], np.zeros((H, W), np.int32)],
+                             min_confirmations=1, unseen_ok=covered, depths=depths,
+                             occlusion_ratio=0.7,
+                             occluded_ok=np.array([True])).tolist() == [False]
 
 
 def test_height_filter() -> None:
