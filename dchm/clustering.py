@@ -244,12 +244,16 @@ def mask_counts(clusters: Sequence[Cluster], point_views: np.ndarray,
     """Per cluster, its masks and their point counts: ``(keys, n)`` with keys (K, 2) int
     ``(view, label)`` (sorted) and n (K,) int, the points each mask gave it."""
     out = []
+    labels = np.asarray(point_labels, np.int64)
+    views = np.asarray(point_views, np.int64)
+    # one int64 per (view, label): a 1-D unique is many times faster than a row unique
+    span = int(labels.max()) + 1 if labels.size else 1
     for c in clusters:
-        keys = np.stack([point_views[c.members], point_labels[c.members]], axis=1)
-        if keys.size == 0:
+        if len(c.members) == 0:
             out.append((np.zeros((0, 2), np.int64), np.zeros(0, np.int64)))
             continue
-        out.append(np.unique(keys, axis=0, return_counts=True))
+        flat, n = np.unique(views[c.members] * span + labels[c.members], return_counts=True)
+        out.append((np.stack([flat // span, flat % span], axis=1), n))
     return out
 
 
