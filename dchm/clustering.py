@@ -25,6 +25,7 @@ __all__ = [
     "mask_counts",
     "dominant_masks",
     "cluster_masks",
+    "mask_owners",
     "expected_points",
     "cluster_confidence",
     "ground_nms",
@@ -266,6 +267,19 @@ def cluster_masks(clusters: Sequence[Cluster], point_views: np.ndarray,
         counts = mask_counts(clusters, point_views, point_labels)
     return [{(int(v), int(lab)) for (v, lab), k in zip(vals, n, strict=True)
              if k >= min_points} for vals, n in counts]
+
+
+def mask_owners(clusters: Sequence[Cluster], point_views: np.ndarray,
+                point_labels: np.ndarray, min_points: int,
+                counts: list[MaskCounts] | None = None) -> dict[tuple[int, int], list[int]]:
+    """``(view, label)`` mask -> the indices of the clusters it gave at least
+    ``min_points`` points (:func:`cluster_masks`, inverted; ``counts`` as there)."""
+    out: dict[tuple[int, int], list[int]] = {}
+    for i, keys in enumerate(cluster_masks(clusters, point_views, point_labels, min_points,
+                                           counts)):
+        for key in keys:
+            out.setdefault(key, []).append(i)
+    return out
 
 
 def cluster_view_masks(clusters: Sequence[Cluster], point_views: np.ndarray,

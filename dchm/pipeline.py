@@ -37,13 +37,13 @@ from .clustering import (
     Cluster,
     cluster_by_id,
     cluster_confidence,
-    cluster_masks,
     cluster_view_counts,
     cluster_view_masks,
     crop_to_area,
     dominant_masks,
     ground_nms,
     mask_counts,
+    mask_owners,
     split_by_masks,
 )
 from .config import ClusteringConfig, DetectorConfig, FusionConfig
@@ -714,8 +714,7 @@ class Detector:
         kept = [clusters[i] for i in keep]
         per_mask = mask_counts(kept, g.view, g.label)
         if kept_masks is not None:
-            for keys in cluster_masks(kept, g.view, g.label, cc.min_samples, per_mask):
-                kept_masks |= keys
+            kept_masks.update(mask_owners(kept, g.view, g.label, cc.min_samples, per_mask))
         names = self.names
         dets = []
         owners = cluster_view_masks(kept, g.view, g.label, cc.min_samples, per_mask)
@@ -746,12 +745,8 @@ class Detector:
                for cam, lab in zip(self.cameras, labels, strict=True)]
         if all(x is None for x in low):
             return out
-        taken: dict[tuple[int, int], list[int]] = {}
         idx_p = np.nonzero(placed)[0]
-        for j, keys in zip(idx_p, cluster_masks([clusters[j] for j in idx_p], g.view,
-                                                 g.label, min_points), strict=True):
-            for key in keys:
-                taken.setdefault(key, []).append(int(j))
+        taken = mask_owners([clusters[j] for j in idx_p], g.view, g.label, min_points)
         idx = np.nonzero(single)[0]
         dom = dominant_masks([clusters[i] for i in idx], g.view, g.label, len(self.cameras),
                              counts[idx])
@@ -766,7 +761,7 @@ class Detector:
             norm = float(np.hypot(ray[0], ray[1]))
             if norm <= 0:
                 continue
-            other = np.stack([clusters[j].centre for j in taken[key]]) - cam
+            other = np.stack([clusters[idx_p[j]].centre for j in taken[key]]) - cam
             across = np.abs(ray[0] * other[:, 1] - ray[1] * other[:, 0]) / norm
             out[i] = bool((across < lateral).any())
         return out
@@ -789,10 +784,8 @@ class Detector:
         idx = np.nonzero(cand)[0]
         dom = dominant_masks([clusters[i] for i in idx], g.view, g.label, len(self.cameras),
                              counts[idx])
-        taken: set[tuple[int, int]] = set()
-        for keys in cluster_masks([c for c, on in zip(clusters, passed, strict=True) if on],
-                                  g.view, g.label, min_points):
-            taken |= keys
+        taken = mask_owners([c for c, on in zip(clusters, passed, strict=True) if on],
+                            g.view, g.label, min_points)
         placed = centres[passed]
         for k, i in enumerate(idx):
             v, lab = int(dom[k, 0]), int(dom[k, 1])

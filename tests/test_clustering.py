@@ -17,6 +17,7 @@ from dchm.clustering import (
     dominant_masks,
     expected_points,
     ground_nms,
+    mask_owners,
     split_by_masks,
 )
 from dchm.config import ClusteringConfig, ConfigError, FootpointConfig
@@ -177,4 +178,7 @@ def test_dominant_and_contributing_masks_of_clusters() -> None:
     assert dom.tolist() == [[0, 3], [0, 4], [-1, -1]]
     assert cluster_masks([a, b, empty], views, labels, 4) == [{(0, 3), (1, 7)}, set(), set()]
     assert cluster_masks([b], views, labels, 1) == [{(0, 4), (1, 7)}]
+    assert mask_owners([a, b, empty], views, labels, 1) == {(0, 3): [0], (0, 4): [0, 1],
+                                                             (1, 7): [0, 1]}
+    assert mask_owners([a, b, empty], views, labels, 4) == {(0, 3): [0], (1, 7): [0]}
     assert dominant_masks([], views, labels, 2).shape == (0, 2)

@@ -88,3 +88,18 @@ def test_untrusted_pixels_of_an_online_view() -> None:
     assert half is not None and half.shape == (H // 2, W // 2) and half[15, 24]
     fitted, _, _, _ = _scene(untrusted=False)
     assert fitted.segmenter.untrusted("C1", (H, W)) is None
+
+
+def test_cluster_reports_the_masks_of_its_detections_to_the_caller() -> None:
+    # the learning step keeps these masks out of the background: the caller's own set must
+    # receive them (a rebinding `|=` once left it empty and the boxes' recall at 0)
+    det, _, _, labels = _scene(untrusted=False)
+    rng = np.random.default_rng(0)
+    parts = [_points((2.0, 3.0), 0, 1, 30), _points((2.0, 3.0), 1, 1, 30)]
+    g = Gaussians.concat(parts)
+    g.means[:, :2] += rng.normal(0, 0.03, (len(g), 2))
+    ids = np.ones(len(g), np.int64)
+    kept: set[tuple[int, int]] = set()
+    dets = det._cluster(g, ids, labels, kept_masks=kept)
+    assert len(dets) == 1
+    assert kept == {(0, 1), (1, 1)}
