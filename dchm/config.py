@@ -136,6 +136,17 @@ class SegmentationConfig:
         about its centre (unitless, (0, 1]; no ``bg_box_pad``): a person fills the middle of
         their box, and the wrong guess differs from the frame over the whole box, which
         made box-wide blobs and detections beside the person.
+    bg_search_crops: on online cameras whose person boxes are not trusted
+        (``bg_box_trust``: the box detector misses most people there, as on renders or in
+        crowds of small people), the blobs holding pixels never yet seen as background are
+        searched for people in crops around them, at most this many crops per frame set,
+        blobs with the most such pixels first (one box-detector run each; 0 = off). A blob
+        a box is found in keeps, of its never-seen pixels, only those inside the box
+        narrowed to ``bg_unseen_box_width`` (the rest is the seed's wrong filled-in floor,
+        which put detections beside people); blobs with no box are left as they are, and
+        the background still learns the whole blob. Searched at ``bg_seed_score``.
+    bg_search_pad: each crop is a square around its blob's bounding box, the longer side
+        grown by this fraction (unitless): the detector needs some floor around a person.
     bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
         (0 = no inpainting: the first frame is the seed as it is).
     bg_ghost_min_edge: online models absorb ghosts at once: a foreground blob whose outline
@@ -200,6 +211,8 @@ class SegmentationConfig:
     bg_box_trust: float = 0.7
     bg_unseen_boxes: bool = True
     bg_unseen_box_width: float = 0.8
+    bg_search_crops: int = 32
+    bg_search_pad: float = 0.5
     bg_ghost_min_edge: float = 12.0
     bg_ghost_before_detection: bool = True
     fg_threshold: float = 15.0
@@ -245,6 +258,8 @@ class SegmentationConfig:
             raise ConfigError(f"SegmentationConfig.bg_unseen_boxes: expected a bool, got "
                               f"{self.bg_unseen_boxes!r}")
         _num(self, "bg_unseen_box_width", 0, 1, lo_open=True)
+        _num(self, "bg_search_crops", 0, 1000, integer=True)
+        _num(self, "bg_search_pad", 0, 10)
         _num(self, "bg_ghost_min_edge", 0, 10000)
         if not isinstance(self.bg_ghost_before_detection, bool):
             raise ConfigError(f"SegmentationConfig.bg_ghost_before_detection: expected a bool, "

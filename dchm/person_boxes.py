@@ -42,6 +42,7 @@ __all__ = [
     "shared_person_boxes",
     "decode",
     "merge_boxes",
+    "blob_crops",
     "tile_grid",
     "boxes_mask",
     "CARD_TASK",
@@ -235,6 +236,50 @@ class PersonBoxDetector:
             all_cut.append(cut)
         return merge_boxes(np.concatenate(all_b), np.concatenate(all_s),
                            np.concatenate(all_cut), nms_iou=nms_iou)
+
+
+    def detect_in(self, image: np.ndarray, crops: np.ndarray, *,
+                  score_threshold: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Person boxes found in ``crops`` of ``image``, one network run per crop (each crop
+        resized to the network input, so people small in the frame are seen larger); same
+        returns as :meth:`detect`, in ``image`` pixels, merged by :func:`merge_boxes`.
+
+        crops: (N, 4) int ``x0, y0, x1, y1`` pixels of ``image`` (from :func:`blob_crops`).
+        """
+        image = _check_image(image)
+        all_b, all_s = [], []
+        for x0, y0, x1, y1 in np.asarray(crops, np.int64).reshape(-1, 4):
+            b, s = self.detect(image[y0:y1, x0:x1], score_threshold=score_threshold)
+            all_b.append(b + np.array([x0, y0, x0, y0], np.float32))
+            all_s.append(s)
+        if not all_b:
+            return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+        return merge_boxes(np.concatenate(all_b), np.concatenate(all_s))
+
+
+def blob_crops(labels: np.ndarray, ids: np.ndarray, *, pad: float = 0.5,
+               min_side: int = 8) -> np.ndarray:
+    """Square crops around blobs, for :meth:`PersonBoxDetector.detect_in`.
+
+    labels: (H, W) int labels; ids: (K,) the labels to crop. Each crop is centred on its
+    blob's bounding box, its side the box's longer side times ``1 + pad``, clipped to the
+    image; crops narrower or lower than ``min_side`` pixels, and labels the image does not
+    hold, are left out. Returns (N, 4) int64 ``x0, y0, x1, y1`` pixels, in ``ids`` order.
+    """
+    lab = np.asarray(labels)
+    H, W = lab.shape
+    out = []
+    for i in np.asarray(ids).reshape(-1):
+        ys, xs = np.nonzero(lab == i)
+        if ys.size == 0:
+            continue
+        side = max(ys.max() + 1 - ys.min(), xs.max() + 1 - xs.min()) * (1.0 + pad)
+        cy, cx = (ys.min() + ys.max() + 1) / 2, (xs.min() + xs.max() + 1) / 2
+        x0, x1 = int(max(0, cx - side / 2)), int(min(W, np.ceil(cx + side / 2)))
+        y0, y1 = int(max(0, cy - side / 2)), int(min(H, np.ceil(cy + side / 2)))
+        if x1 - x0 >= min_side and y1 - y0 >= min_side:
+            out.append((x0, y0, x1, y1))
+    return np.asarray(out, np.int64).reshape(-1, 4)
 
 
 def boxes_mask(boxes: np.ndarray, shape: tuple[int, int], *, margin: int = 0) -> np.ndarray:

@@ -76,7 +76,13 @@ from .geometry import ground_depth_map
 from .imageio import shrink_image
 from .localisation import bearing_positions
 from .matching import match_labels
-from .person_boxes import PersonBoxDetector, PersonBoxError, boxes_mask, shared_person_boxes
+from .person_boxes import (
+    PersonBoxDetector,
+    PersonBoxError,
+    blob_crops,
+    boxes_mask,
+    shared_person_boxes,
+)
 from .plausibility import plausible_blobs, view_support
 from .segmentation import (
     BackgroundSegmenter,
@@ -467,19 +473,24 @@ class Detector:
         """``labels`` without the foreground on online views' pixels never yet seen as
         background that no person box of the frame covers (each narrowed to
         ``segmentation.bg_unseen_box_width`` of its width; ``segmentation.bg_unseen_boxes``,
-        :meth:`BackgroundSegmenter.unseen_outside`); blob pieces left smaller than
-        ``segmentation.min_area`` go too. Also returns, per view, the labels taken out
-        (``None`` where none were)."""
+        :meth:`BackgroundSegmenter.unseen_outside`), or, on views whose boxes are not
+        trusted, outside the boxes a search in crops found in the blob
+        (:meth:`_searched_unseen`); blob pieces left smaller than ``segmentation.min_area``
+        go too. Also returns, per view, the labels taken out (``None`` where none were)."""
         seg = self.segmenter
         assert isinstance(seg, BackgroundSegmenter)
+        drops: list[np.ndarray | None] = [None] * len(labels)
+        need = [seg.needs_people(cam.name) for cam in self.cameras]
+        if seg.config.bg_unseen_boxes and any(need) and boxes.available():
+            for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True)):
+                if need[j]:
+                    drops[j] = seg.unseen_outside(cam.name, boxes_mask(_narrowed(
+                        boxes.get(cam.name), seg.config.bg_unseen_box_width), lab.shape))
+            searched = self._searched_unseen(labels, boxes)
+            drops = [d if d is not None else f for d, f in zip(drops, searched, strict=True)]
         out: list[np.ndarray] = []
         gone: list[np.ndarray | None] = []
-        for lab, cam in zip(labels, self.cameras, strict=True):
-            drop = None
-            if seg.config.bg_unseen_boxes and seg.needs_people(cam.name) and \
-                    boxes.available():
-                drop = seg.unseen_outside(cam.name, boxes_mask(_narrowed(
-                    boxes.get(cam.name), seg.config.bg_unseen_box_width), lab.shape))
+        for lab, drop in zip(labels, drops, strict=True):
             if drop is None or not (drop & (lab > 0)).any():
                 out.append(lab)
                 gone.append(None)
@@ -490,6 +501,57 @@ class Detector:
             out.append(kept)
             gone.append(np.where(kept == 0, lab, 0).astype(np.int32))
         return out, gone
+
+    def _searched_unseen(self, labels: list[np.ndarray], boxes: _BoxCache
+                         ) -> list[np.ndarray | None]:
+        """Per view, (H, W) bool: the never-seen pixels to leave out of the blobs that a
+        person search in crops found someone in, on online views whose person boxes are not
+        trusted (``segmentation.bg_search_crops``); ``None`` where there are none.
+
+        The candidates are the blobs holding at least ``segmentation.min_area`` of the
+        image of pixels never yet seen as background, over all views, most such pixels
+        first, at most ``bg_search_crops`` of them per frame set (one box-detector run
+        each, :meth:`~dchm.person_boxes.PersonBoxDetector.detect_in` at
+        ``bg_seed_score``). A blob that holds a found box, narrowed to
+        ``bg_unseen_box_width``, keeps of its never-seen pixels those inside it.
+        """
+        seg = self.segmenter
+        assert isinstance(seg, BackgroundSegmenter)
+        cfg = seg.config
+        out: list[np.ndarray | None] = [None] * len(labels)
+        if cfg.bg_search_crops <= 0:
+            return out
+        never: dict[int, np.ndarray] = {}
+        cands: list[tuple[int, int, int]] = []    # (-never-seen pixels, view, label)
+        for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True)):
+            if seg.boxes_trusted(cam.name) or not (lab > 0).any():
+                continue
+            nv = seg.never_seen(cam.name, lab.shape)
+            if nv is None:
+                continue
+            hit = np.bincount(lab[nv & (lab > 0)], minlength=int(lab.max()) + 1)
+            hit[0] = 0
+            least = max(1, int(round(cfg.min_area * lab.size)))
+            cands += [(-int(hit[i]), j, int(i)) for i in np.flatnonzero(hit >= least)]
+            never[j] = nv
+        if not cands:
+            return out
+        det = self.person_box_detector()
+        assert det is not None
+        chosen = sorted(cands)[:cfg.bg_search_crops]
+        for j in sorted({v for _, v, _ in chosen}):
+            lab, name = labels[j], self.cameras[j].name
+            crops = blob_crops(lab, np.array([i for _, v, i in chosen if v == j]),
+                               pad=cfg.bg_search_pad)
+            found, _ = det.detect_in(boxes.image(name), crops,
+                                     score_threshold=cfg.bg_seed_score)
+            if not len(found):
+                continue
+            inside = boxes_mask(_narrowed(found, cfg.bg_unseen_box_width), lab.shape)
+            held = np.unique(lab[inside & (lab > 0)])
+            drop = never[j] & ~inside & np.isin(lab, held[held > 0])
+            out[j] = drop if drop.any() else None
+        return out
 
     def _ghosts_out(self, images: Mapping[str, np.ndarray], labels: list[np.ndarray],
                     gone: list[np.ndarray | None]
@@ -811,6 +873,10 @@ class _BoxCache:
     def available(self) -> bool:
         """Whether a person detector is there (loaded at first need)."""
         return self._detector.person_box_detector() is not None
+
+    def image(self, name: str) -> np.ndarray:
+        """Camera ``name``'s (H, W, 3) uint8 RGB frame at processing resolution."""
+        return self._images[name]
 
     def get(self, name: str) -> np.ndarray:
         """(N, 4) float32 ``x1, y1, x2, y2`` boxes of camera ``name``."""

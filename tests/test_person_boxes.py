@@ -17,6 +17,7 @@ from dchm.person_boxes import (
     DEFAULT_CONTRACT,
     PersonBoxDetector,
     PersonBoxError,
+    blob_crops,
     decode,
     load_person_boxes,
     merge_boxes,
@@ -242,6 +243,28 @@ def test_detect_tiled_maps_tile_boxes_to_the_image(tmp_path: Path) -> None:
     assert scores.shape == (3,)
     boxes, _ = det.detect_tiled(np.zeros((H, W, 3), np.uint8), grid=(3, 1), overlap=0.0)
     assert len(boxes) == 4  # + the whole image's box (75, 25, 225, 75): IoU < 0.5 with each
+
+
+def test_detect_in_maps_crop_boxes_to_the_image(tmp_path: Path) -> None:
+    rows = [((0.25, 0.25, 0.75, 0.75), 0.9, 1.0)]  # the middle of whatever it is shown
+    det = PersonBoxDetector(fake_ssd(tmp_path / "m.onnx", rows), score_threshold=0.5)
+    image = np.zeros((100, 300, 3), np.uint8)
+    boxes, scores = det.detect_in(image, np.array([[0, 0, 40, 40], [200, 20, 280, 100]]))
+    np.testing.assert_allclose(boxes, [[10, 10, 30, 30], [220, 40, 260, 80]], atol=1e-4)
+    assert scores.shape == (2,)
+    boxes, scores = det.detect_in(image, np.zeros((0, 4), np.int64))
+    assert boxes.shape == (0, 4) and scores.shape == (0,)
+
+
+def test_blob_crops_are_padded_squares_clipped_to_the_image() -> None:
+    lab = np.zeros((100, 200), np.int32)
+    lab[40:60, 90:100] = 3      # 20 rows x 10 columns
+    lab[0:10, 0:4] = 5          # in the corner: clipped
+    lab[98:100, 199] = 7        # one column at the edge: too small a crop
+    crops = blob_crops(lab, np.array([3, 5, 7, 9]), pad=0.5, min_side=8)
+    # blob 3: side 20 * 1.5 = 30 about its centre (95, 50); blob 5: side 15 about (2, 5)
+    np.testing.assert_array_equal(crops, [[80, 35, 110, 65], [0, 0, 10, 13]])
+    assert blob_crops(lab, np.array([9])).shape == (0, 4)   # a label not in the image
 
 
 # -- the shipped model -----------------------------------------------------------------------
