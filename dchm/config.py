@@ -138,13 +138,16 @@ class SegmentationConfig:
         made box-wide blobs and detections beside the person.
     bg_search_crops: on online cameras whose person boxes are not trusted
         (``bg_box_trust``: the box detector misses most people there, as on renders or in
-        crowds of small people), the blobs holding pixels never yet seen as background are
+        crowds of small people), the blobs holding pixels not yet trusted (seen as
+        background in fewer than ``bg_trust_frames`` frames: the seed's filled-in boxes,
+        and floor where someone the seed boxes missed stood in the first frame) are
         searched for people in crops around them, at most this many crops per frame set,
         blobs with the most such pixels first (one box-detector run each; 0 = off). A blob
-        a box is found in keeps, of its never-seen pixels, only those inside the box
-        narrowed to ``bg_unseen_box_width`` (the rest is the seed's wrong filled-in floor,
-        which put detections beside people); blobs with no box are left as they are, and
-        the background still learns the whole blob. Searched at ``bg_seed_score``.
+        a box is found in keeps, of its untrusted pixels, only those inside the box
+        narrowed to ``bg_unseen_box_width`` (the rest is the seed's wrong filled-in floor or
+        a ghost of the first frame merged with a passer-by, which put detections beside
+        people and on empty floor); blobs with no box are left as they are, and the
+        background still learns the whole blob. Searched at ``bg_seed_score``.
     bg_search_pad: each crop is a square around its blob's bounding box, the longer side
         grown by this fraction (unitless): the detector needs some floor around a person.
     bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution

@@ -474,8 +474,8 @@ class Detector:
         background that no person box of the frame covers (each narrowed to
         ``segmentation.bg_unseen_box_width`` of its width; ``segmentation.bg_unseen_boxes``,
         :meth:`BackgroundSegmenter.unseen_outside`), or, on views whose boxes are not
-        trusted, outside the boxes a search in crops found in the blob
-        (:meth:`_searched_unseen`); blob pieces left smaller than ``segmentation.min_area``
+        trusted, the not yet trusted pixels outside the boxes a search in crops found in the
+        blob (:meth:`_searched_unseen`); blob pieces left smaller than ``segmentation.min_area``
         go too. Also returns, per view, the labels taken out (``None`` where none were)."""
         seg = self.segmenter
         assert isinstance(seg, BackgroundSegmenter)
@@ -504,16 +504,18 @@ class Detector:
 
     def _searched_unseen(self, labels: list[np.ndarray], boxes: _BoxCache
                          ) -> list[np.ndarray | None]:
-        """Per view, (H, W) bool: the never-seen pixels to leave out of the blobs that a
-        person search in crops found someone in, on online views whose person boxes are not
-        trusted (``segmentation.bg_search_crops``); ``None`` where there are none.
+        """Per view, (H, W) bool: the not yet trusted pixels to leave out of the blobs that
+        a person search in crops found someone in, on online views whose person boxes are
+        not trusted (``segmentation.bg_search_crops``); ``None`` where there are none.
 
-        The candidates are the blobs holding at least ``segmentation.min_area`` of the
-        image of pixels never yet seen as background, over all views, most such pixels
-        first, at most ``bg_search_crops`` of them per frame set (one box-detector run
-        each, :meth:`~dchm.person_boxes.PersonBoxDetector.detect_in` at
-        ``bg_seed_score``). A blob that holds a found box, narrowed to
-        ``bg_unseen_box_width``, keeps of its never-seen pixels those inside it.
+        Not yet trusted: seen as background in fewer than ``bg_trust_frames`` frames
+        (:meth:`BackgroundSegmenter.untrusted`): the seed's filled-in boxes, and the floor
+        where someone the seed boxes missed stood in the first frame. The candidates are the
+        blobs holding at least ``segmentation.min_area`` of the image of such pixels, over
+        all views, most such pixels first, at most ``bg_search_crops`` of them per frame set
+        (one box-detector run each, :meth:`~dchm.person_boxes.PersonBoxDetector.detect_in`
+        at ``bg_seed_score``). A blob that holds a found box, narrowed to
+        ``bg_unseen_box_width``, keeps of its untrusted pixels those inside it.
         """
         seg = self.segmenter
         assert isinstance(seg, BackgroundSegmenter)
@@ -521,19 +523,19 @@ class Detector:
         out: list[np.ndarray | None] = [None] * len(labels)
         if cfg.bg_search_crops <= 0:
             return out
-        never: dict[int, np.ndarray] = {}
-        cands: list[tuple[int, int, int]] = []    # (-never-seen pixels, view, label)
+        low: dict[int, np.ndarray] = {}
+        cands: list[tuple[int, int, int]] = []    # (-untrusted pixels, view, label)
         for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True)):
             if seg.boxes_trusted(cam.name) or not (lab > 0).any():
                 continue
-            nv = seg.never_seen(cam.name, lab.shape)
+            nv = seg.untrusted(cam.name, lab.shape)
             if nv is None:
                 continue
             hit = np.bincount(lab[nv & (lab > 0)], minlength=int(lab.max()) + 1)
             hit[0] = 0
             least = max(1, int(round(cfg.min_area * lab.size)))
             cands += [(-int(hit[i]), j, int(i)) for i in np.flatnonzero(hit >= least)]
-            never[j] = nv
+            low[j] = nv
         if not cands:
             return out
         det = self.person_box_detector()
@@ -549,7 +551,7 @@ class Detector:
                 continue
             inside = boxes_mask(_narrowed(found, cfg.bg_unseen_box_width), lab.shape)
             held = np.unique(lab[inside & (lab > 0)])
-            drop = never[j] & ~inside & np.isin(lab, held[held > 0])
+            drop = low[j] & ~inside & np.isin(lab, held[held > 0])
             out[j] = drop if drop.any() else None
         return out
 

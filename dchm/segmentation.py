@@ -302,17 +302,6 @@ class BackgroundSegmenter:
         people its detections stood on (:meth:`note_box_coverage`)."""
         return self._box_cover.get(name, 0.0) >= self.config.bg_box_trust
 
-    def never_seen(self, name: str, shape: tuple[int, int]) -> np.ndarray | None:
-        """(H, W) bool: online camera ``name``'s pixels never yet seen as background (trust
-        0), ``None`` for a fitted camera, one with no such pixels, or a ``shape`` the model
-        does not have (a resized stream not yet seen again)."""
-        with self._lock:
-            trust = self._trust.get(name)
-            if name in self.fitted or trust is None or trust.shape != tuple(shape):
-                return None
-            out = trust == 0
-        return out if out.any() else None
-
     def _masked_limit(self, name: str, shape: tuple[int, ...]) -> int | np.ndarray:
         """How many samples in a row a pixel of camera ``name`` may be kept out before it is
         learned: ``bg_max_masked``, or per pixel ``bg_unseen_max_masked`` on the pixels never

@@ -1,8 +1,9 @@
 """Person search in crops on views whose person boxes are not trusted
-(``SegmentationConfig.bg_search_crops``): a blob that holds pixels never yet seen as
-background is searched for a person in a crop around it; where one is found, the blob keeps
-of its never-seen pixels only those inside the (narrowed) box, the rest being the seed's
-wrong filled-in floor."""
+(``SegmentationConfig.bg_search_crops``): a blob that holds pixels not yet trusted (seen as
+background in fewer than ``bg_trust_frames`` frames) is searched for a person in a crop
+around it; where one is found, the blob keeps of those pixels only the ones inside the
+(narrowed) box, the rest being the seed's wrong filled-in floor or a ghost of the first
+frame."""
 
 from __future__ import annotations
 
@@ -37,17 +38,27 @@ class FakeBoxes:
         return np.array([self.found], np.float32), np.array([0.5], np.float32)
 
 
+def _site() -> np.ndarray:
+    """The empty site: a textured floor (a uniform frame would count as a blanked feed)."""
+    return np.random.default_rng(0).integers(60, 200, (H, W, 3)).astype(np.uint8)
+
+
 def _scene(found: tuple[float, float, float, float] | None, crops: int = 32,
-           trusted: bool = False) -> tuple[Detector, FakeBoxes, list[np.ndarray]]:
+           trusted: bool = False, watched: bool = True
+           ) -> tuple[Detector, FakeBoxes, list[np.ndarray]]:
+    """Two online views seeded with ``HOLE`` unknown; ``watched``: then shown the empty
+    site with the hole kept out until the rest is trusted (else seen once, at the seed)."""
     cfg = DetectorConfig(segmentation=SegmentationConfig(bg_search_crops=crops))
     seg = BackgroundSegmenter(cfg.segmentation)
     boxes = FakeBoxes(found)
     det = Detector(_calibration(), cfg, segmenter=seg, person_boxes=boxes)  # type: ignore[arg-type]
-    frame = np.full((H, W, 3), 90, np.uint8)
+    frame = _site()
     hole = np.zeros((H, W), bool)
     hole[HOLE] = True
     for cam in det.cameras:
         seg.seed(cam.name, frame, hole)
+        for _ in range(cfg.segmentation.bg_trust_frames if watched else 0):
+            seg.observe(frame, cam.name, hole.astype(np.int32))
         if trusted:
             seg.note_box_coverage(cam.name, 1.0)
     labels = [np.zeros((H, W), np.int32) for _ in det.cameras]
@@ -56,25 +67,34 @@ def _scene(found: tuple[float, float, float, float] | None, crops: int = 32,
 
 
 def _search(det: Detector, labels: list[np.ndarray]) -> tuple[list[np.ndarray], list]:
-    images = {c.name: np.full((H, W, 3), 90, np.uint8) for c in det.cameras}
+    images = {c.name: _site() for c in det.cameras}
     return det._unseen_in_boxes(labels, _BoxCache(det, images))
 
 
-def test_a_blob_keeps_its_never_seen_pixels_inside_the_found_box() -> None:
+def test_a_blob_keeps_its_untrusted_pixels_inside_the_found_box() -> None:
     det, boxes, labels = _scene(found=(30.0, 12.0, 50.0, 50.0))
     out, gone = _search(det, labels)
     assert len(boxes.crops) == 1 and len(boxes.crops[0]) == 1     # one blob, one crop
     x0, y0, x1, y1 = boxes.crops[0][0]
     assert x0 <= 18 and y0 <= 8 and x1 >= 62 and y1 >= 52       # the crop holds the blob
     lab = out[0]
-    # the box narrowed to 80 % of its width: columns 32-47 of the never-seen rows stay
+    # the box narrowed to 80 % of its width: columns 32-47 of the unknown rows stay
     assert (lab[12:50, 33:47] == 1).all()
     assert (lab[12:50, 20:30] == 0).all() and (lab[12:50, 51:60] == 0).all()
-    # pixels seen as background at the seed are not the rule's: the blob's rim outside the
-    # hole stays where it joins the kept part
-    assert lab[9, 40] == 1
+    # pixels trusted as background are not the rule's: the blob's rim outside the hole
+    # stays where it joins the kept part
+    assert lab[9, 40] == 1 and lab[9, 20] == 1
     assert gone[0] is not None and (gone[0][12:50, 20:30] > 0).all()   # learned as before
     assert gone[1] is None and (out[1] == 0).all()
+
+
+def test_floor_seen_only_in_the_first_frame_is_not_trusted_yet() -> None:
+    # the first frame alone is one sighting: someone the seed boxes missed may have stood
+    # there, and their ghost merges with the passer-by the crop finds
+    det, boxes, labels = _scene(found=(30.0, 12.0, 50.0, 50.0), watched=False)
+    lab = _search(det, labels)[0][0]
+    assert (lab[12:50, 33:47] == 1).all()
+    assert lab[9, 40] == 0 and lab[9, 20] == 0 and (lab[12:50, 18:30] == 0).all()
 
 
 def test_no_box_found_leaves_the_blob_alone() -> None:
