@@ -214,7 +214,7 @@ class SegmentationConfig:
     bg_box_trust: float = 0.7
     bg_unseen_boxes: bool = True
     bg_unseen_box_width: float = 0.8
-    bg_search_crops: int = 32
+    bg_search_crops: int = 16
     bg_search_pad: float = 0.5
     bg_ghost_min_edge: float = 12.0
     bg_ghost_before_detection: bool = True
