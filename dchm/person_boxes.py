@@ -237,7 +237,6 @@ class PersonBoxDetector:
         return merge_boxes(np.concatenate(all_b), np.concatenate(all_s),
                            np.concatenate(all_cut), nms_iou=nms_iou)
 
-
     def detect_in(self, image: np.ndarray, crops: np.ndarray, *,
                   score_threshold: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Person boxes found in ``crops`` of ``image``, one network run per crop (each crop

@@ -475,7 +475,7 @@ class Detector:
         ``segmentation.bg_unseen_box_width`` of its width; ``segmentation.bg_unseen_boxes``,
         :meth:`BackgroundSegmenter.unseen_outside`), or, on views whose boxes are not
         trusted, the not yet trusted pixels outside the boxes a search in crops found in the
-        blob (:meth:`_searched_unseen`); blob pieces left smaller than ``segmentation.min_area``
+        blob (:meth:`_searched_untrusted`); blob pieces left smaller than ``segmentation.min_area``
         go too. Also returns, per view, the labels taken out (``None`` where none were)."""
         seg = self.segmenter
         assert isinstance(seg, BackgroundSegmenter)
@@ -486,7 +486,7 @@ class Detector:
                 if need[j]:
                     drops[j] = seg.unseen_outside(cam.name, boxes_mask(_narrowed(
                         boxes.get(cam.name), seg.config.bg_unseen_box_width), lab.shape))
-            searched = self._searched_unseen(labels, boxes)
+            searched = self._searched_untrusted(labels, boxes)
             drops = [d if d is not None else f for d, f in zip(drops, searched, strict=True)]
         out: list[np.ndarray] = []
         gone: list[np.ndarray | None] = []
@@ -502,7 +502,7 @@ class Detector:
             gone.append(np.where(kept == 0, lab, 0).astype(np.int32))
         return out, gone
 
-    def _searched_unseen(self, labels: list[np.ndarray], boxes: _BoxCache
+    def _searched_untrusted(self, labels: list[np.ndarray], boxes: _BoxCache
                          ) -> list[np.ndarray | None]:
         """Per view, (H, W) bool: the not yet trusted pixels to leave out of the blobs that
         a person search in crops found someone in, on online views whose person boxes are
@@ -528,14 +528,14 @@ class Detector:
         for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True)):
             if seg.boxes_trusted(cam.name) or not (lab > 0).any():
                 continue
-            nv = seg.untrusted(cam.name, lab.shape)
-            if nv is None:
+            untrusted = seg.untrusted(cam.name, lab.shape)
+            if untrusted is None:
                 continue
-            hit = np.bincount(lab[nv & (lab > 0)], minlength=int(lab.max()) + 1)
+            hit = np.bincount(lab[untrusted & (lab > 0)], minlength=int(lab.max()) + 1)
             hit[0] = 0
             least = max(1, int(round(cfg.min_area * lab.size)))
             cands += [(-int(hit[i]), j, int(i)) for i in np.flatnonzero(hit >= least)]
-            low[j] = nv
+            low[j] = untrusted
         if not cands:
             return out
         det = self.person_box_detector()

@@ -292,7 +292,7 @@ class BackgroundSegmenter:
             pm = np.asarray(people, bool)
             if (not cfg.bg_unseen_boxes or name in self.fitted or trust is None
                     or trust.shape != pm.shape      # a resized stream: not yet re-seen
-                    or self._box_cover.get(name, 0.0) < cfg.bg_box_trust):
+                    or not self.boxes_trusted(name)):
                 return None
             out = (trust == 0) & ~pm
         return out if out.any() else None
@@ -310,7 +310,7 @@ class BackgroundSegmenter:
         trust = self._trust.get(name)
         if (cfg.bg_unseen_max_masked <= 0 or name in self.fitted or trust is None
                 or trust.shape != shape
-                or self._box_cover.get(name, 0.0) >= cfg.bg_box_trust):
+                or self.boxes_trusted(name)):
             return cfg.bg_max_masked
         return np.where(trust == 0, min(cfg.bg_unseen_max_masked, cfg.bg_max_masked),
                         cfg.bg_max_masked)
@@ -403,7 +403,7 @@ class BackgroundSegmenter:
             if pm.shape != fg.shape:
                 pm = cv2.resize(pm.astype(np.uint8), (fg.shape[1], fg.shape[0]),
                                 interpolation=cv2.INTER_NEAREST) > 0
-            seen = pm if self._box_cover.get(name, 0.0) >= cfg.bg_box_trust else fg
+            seen = pm if self.boxes_trusted(name) else fg
             keep_out = np.where(trust == 0, pm, seen)
         d = frame.astype(np.float32) - B
         calm = _chsum(cv2.multiply(d, d)) < cfg.fg_threshold ** 2
