@@ -265,15 +265,19 @@ def blob_crops(labels: np.ndarray, ids: np.ndarray, *, pad: float = 0.5,
     image; crops narrower or lower than ``min_side`` pixels, and labels the image does not
     hold, are left out. Returns (N, 4) int64 ``x0, y0, x1, y1`` pixels, in ``ids`` order.
     """
+    from scipy.ndimage import find_objects
+
     lab = np.asarray(labels)
     H, W = lab.shape
+    objs = find_objects(np.ascontiguousarray(np.maximum(lab, 0), np.int32))  # one pass
     out = []
     for i in np.asarray(ids).reshape(-1):
-        ys, xs = np.nonzero(lab == i)
-        if ys.size == 0:
+        sl = objs[int(i) - 1] if 1 <= int(i) <= len(objs) else None
+        if sl is None:
             continue
-        side = max(ys.max() + 1 - ys.min(), xs.max() + 1 - xs.min()) * (1.0 + pad)
-        cy, cx = (ys.min() + ys.max() + 1) / 2, (xs.min() + xs.max() + 1) / 2
+        (r0, r1), (c0, c1) = (sl[0].start, sl[0].stop), (sl[1].start, sl[1].stop)
+        side = max(r1 - r0, c1 - c0) * (1.0 + pad)
+        cy, cx = (r0 + r1) / 2, (c0 + c1) / 2
         x0, x1 = int(max(0, cx - side / 2)), int(min(W, np.ceil(cx + side / 2)))
         y0, y1 = int(max(0, cy - side / 2)), int(min(H, np.ceil(cy + side / 2)))
         if x1 - x0 >= min_side and y1 - y0 >= min_side:

@@ -503,7 +503,7 @@ class Detector:
         return out, gone
 
     def _searched_untrusted(self, labels: list[np.ndarray], boxes: _BoxCache
-                         ) -> list[np.ndarray | None]:
+                            ) -> list[np.ndarray | None]:
         """Per view, (H, W) bool: the not yet trusted pixels to leave out of the blobs that
         a person search in crops found someone in, on online views whose person boxes are
         not trusted (``segmentation.bg_search_crops``); ``None`` where there are none.
