@@ -150,6 +150,19 @@ class SegmentationConfig:
         background still learns the whole blob. Searched at ``bg_seed_score``.
     bg_search_pad: each crop is a square around its blob's bounding box, the longer side
         grown by this fraction (unitless): the detector needs some floor around a person.
+    bg_vote_frames: for an online camera's first this many frames, while its person boxes
+        are not trusted (``bg_box_trust``), only the boxes keep people out of its samples on
+        the pixels not yet trusted (seen as background in fewer than ``bg_trust_frames``
+        frames), as on the never-seen ones, instead of the whole foreground (frames; 0 =
+        only on the never-seen pixels). There the model still holds the first frame with
+        everyone in it whom the seed boxes missed, and a walker's ghost is foreground: kept
+        out, it was never replaced. Let in, the median over the first samples votes the
+        walkers out. After these frames the foreground keeps people out again, so that
+        someone who stops on such a pixel is not learned (10 frames learned the preset's
+        standing people: 75.7). Cold starts, shipped ONNX, against 0: the synthetic
+        cold-start preset 79.8 -> 80.2, the synthetic bench scene 65.3 -> 72.7, MultiviewX
+        52.1 -> 56.7 (58.6 at 5 frames), terrace-dev 83.9 (its test split) and 87.5 -> 87.8
+        (all 290 frames); batch rows cannot change (registered backgrounds).
     bg_seed_inpaint: inpainting radius for those boxes, pixels at processing resolution
         (0 = no inpainting: the first frame is the seed as it is).
     bg_ghost_min_edge: online models absorb ghosts at once: a foreground blob whose outline
@@ -216,6 +229,7 @@ class SegmentationConfig:
     bg_unseen_box_width: float = 0.8
     bg_search_crops: int = 16
     bg_search_pad: float = 0.5
+    bg_vote_frames: int = 6
     bg_ghost_min_edge: float = 12.0
     bg_ghost_before_detection: bool = True
     fg_threshold: float = 15.0
@@ -255,6 +269,7 @@ class SegmentationConfig:
                               f"{self.bg_seed_boxes!r}")
         _num(self, "bg_seed_score", 0, 1)
         _num(self, "bg_seed_inpaint", 0, 50, integer=True)
+        _num(self, "bg_vote_frames", 0, 10000, integer=True)
         _num(self, "bg_box_pad", 0, 100, integer=True)
         _num(self, "bg_box_trust", 0, 1)
         if not isinstance(self.bg_unseen_boxes, bool):

@@ -403,8 +403,14 @@ class BackgroundSegmenter:
             if pm.shape != fg.shape:
                 pm = cv2.resize(pm.astype(np.uint8), (fg.shape[1], fg.shape[0]),
                                 interpolation=cv2.INTER_NEAREST) > 0
-            seen = pm if self.boxes_trusted(name) else fg
-            keep_out = np.where(trust == 0, pm, seen)
+            trusted = self.boxes_trusted(name)
+            seen = pm if trusted else fg
+            # boxes alone keep people out where the model has never seen the floor and, in a
+            # view's first bg_vote_frames frames while its boxes are not trusted, wherever
+            # the floor is not yet trusted: there the model still holds the first frame
+            early = not trusted and self._frames_seen.get(name, 0) < cfg.bg_vote_frames
+            unsure = trust < cfg.bg_trust_frames if early else trust == 0
+            keep_out = np.where(unsure, pm, seen)
         d = frame.astype(np.float32) - B
         calm = _chsum(cv2.multiply(d, d)) < cfg.fg_threshold ** 2
         grow = calm & ~keep_out

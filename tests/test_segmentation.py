@@ -452,6 +452,65 @@ def test_foreground_staying_on_never_seen_pixels_is_learned_sooner_without_trust
         SegmentationConfig(bg_unseen_max_masked=-1)
 
 
+def _walker_left(vote_frames: int, frames: int = 5, box_cover: float = 0.0) -> float:
+    """Someone the seed boxes missed stands in the first frame (so the model starts with
+    them), then leaves: the frames show the floor there, and the foreground still holds
+    their ghost (no person box anywhere: ``people`` is an empty box mask). Returns how far
+    (mean RGB distance) the model is from the floor there after ``frames`` frame sets."""
+    bg = _background()
+    first = bg.copy()
+    first[20:60, 40:60] = (200, 30, 200)
+    seg = BackgroundSegmenter(SegmentationConfig(bg_vote_frames=vote_frames,
+                                                 bg_ghost_min_edge=0.0, noise_smoothing=1.0))
+    seg.seed("C1", first)                          # nobody boxed: nothing filled in
+    seg.note_box_coverage("C1", box_cover)
+    ghost = np.zeros((H, W), np.int32)
+    ghost[20:60, 40:60] = 1
+    for _ in range(frames):
+        seg.observe(bg, "C1", ghost, people=np.zeros((H, W), bool))
+    model = seg.background("C1", H, W)[20:60, 40:60].astype(np.float64)
+    return float(np.abs(model - bg[20:60, 40:60]).sum(axis=2).mean())
+
+
+def test_the_first_frames_vote_out_the_people_the_seed_boxes_missed() -> None:
+    # floor seen only in the first frame is not trusted yet: in a view's first
+    # bg_vote_frames frames only person boxes keep people out there, so the median over
+    # those samples replaces the departed person with the floor
+    assert SegmentationConfig().bg_vote_frames > 0
+    assert _walker_left(vote_frames=6) < 10.0
+    # off, the ghost's foreground kept the floor out of every sample: the person stays
+    assert _walker_left(vote_frames=0) > 100.0
+    # where the boxes are trusted they alone keep people out anyway (bg_box_trust)
+    assert _walker_left(vote_frames=0, box_cover=1.0) < 10.0
+    with pytest.raises(ConfigError, match="bg_vote_frames"):
+        SegmentationConfig(bg_vote_frames=-1)
+
+
+def test_after_the_first_frames_foreground_on_untrusted_floor_is_kept_out_again() -> None:
+    # someone who stops on floor that is not yet trusted after the first frames is not
+    # learned: the foreground keeps them out again (within the window they would be)
+    bg = _background()
+    person = bg.copy()
+    person[20:60, 40:60] = (40, 200, 40)
+    fg = np.zeros((H, W), np.int32)
+    fg[20:60, 40:60] = 1
+    boxed = fg > 0
+
+    def model_after(vote_frames: int) -> float:
+        seg = BackgroundSegmenter(SegmentationConfig(bg_vote_frames=vote_frames,
+                                                     bg_ghost_min_edge=0.0))
+        seg.seed("C1", bg)
+        for _ in range(3):          # a person box keeps them out: the floor stays untrusted
+            seg.observe(person, "C1", fg, people=boxed)
+        for _ in range(4):          # then the boxes lose them
+            seg.observe(person, "C1", fg, people=np.zeros((H, W), bool))
+        model = seg.background("C1", H, W)[20:60, 40:60].astype(np.float64)
+        return float(np.abs(model - bg[20:60, 40:60]).sum(axis=2).mean())
+
+    assert model_after(vote_frames=3) < 10.0       # still the floor
+    assert model_after(vote_frames=10) > 100.0     # inside the window: learned
+
+
 # -- ghosts: floor the model still holds a departed person on -------------------------------
 def _floor(h: int = 60, w: int = 80) -> np.ndarray:
     """(h, w, 3) uint8: a smooth floor, no edges."""
