@@ -481,11 +481,12 @@ class Detector:
         assert isinstance(seg, BackgroundSegmenter)
         drops: list[np.ndarray | None] = [None] * len(labels)
         need = [seg.needs_people(cam.name) for cam in self.cameras]
-        if seg.config.bg_unseen_boxes and any(need) and boxes.available():
-            for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True)):
-                if need[j]:
-                    drops[j] = seg.unseen_outside(cam.name, boxes_mask(_narrowed(
-                        boxes.get(cam.name), seg.config.bg_unseen_box_width), lab.shape))
+        if any(need) and boxes.available():
+            if seg.config.bg_unseen_boxes:
+                for j, (lab, cam) in enumerate(zip(labels, self.cameras, strict=True)):
+                    if need[j]:
+                        drops[j] = seg.unseen_outside(cam.name, boxes_mask(_narrowed(
+                            boxes.get(cam.name), seg.config.bg_unseen_box_width), lab.shape))
             searched = self._searched_untrusted(labels, boxes)
             drops = [d if d is not None else f for d, f in zip(drops, searched, strict=True)]
         out: list[np.ndarray] = []

@@ -44,11 +44,12 @@ def _site() -> np.ndarray:
 
 
 def _scene(found: tuple[float, float, float, float] | None, crops: int = 32,
-           trusted: bool = False, watched: bool = True
+           trusted: bool = False, watched: bool = True, unseen_boxes: bool = True
            ) -> tuple[Detector, FakeBoxes, list[np.ndarray]]:
     """Two online views seeded with ``HOLE`` unknown; ``watched``: then shown the empty
     site with the hole kept out until the rest is trusted (else seen once, at the seed)."""
-    cfg = DetectorConfig(segmentation=SegmentationConfig(bg_search_crops=crops))
+    cfg = DetectorConfig(segmentation=SegmentationConfig(bg_search_crops=crops,
+                                                         bg_unseen_boxes=unseen_boxes))
     seg = BackgroundSegmenter(cfg.segmentation)
     boxes = FakeBoxes(found)
     det = Detector(_calibration(), cfg, segmenter=seg, person_boxes=boxes)  # type: ignore[arg-type]
@@ -95,6 +96,15 @@ def test_floor_seen_only_in_the_first_frame_is_not_trusted_yet() -> None:
     lab = _search(det, labels)[0][0]
     assert (lab[12:50, 33:47] == 1).all()
     assert lab[9, 40] == 0 and lab[9, 20] == 0 and (lab[12:50, 18:30] == 0).all()
+
+
+def test_the_search_runs_with_bg_unseen_boxes_off() -> None:
+    # the search is its own setting (bg_search_crops): the trusted-boxes rule being off
+    # does not switch it off too
+    det, boxes, labels = _scene(found=(30.0, 12.0, 50.0, 50.0), unseen_boxes=False)
+    lab = _search(det, labels)[0][0]
+    assert len(boxes.crops) == 1
+    assert (lab[12:50, 33:47] == 1).all() and (lab[12:50, 20:30] == 0).all()
 
 
 def test_no_box_found_leaves_the_blob_alone() -> None:
